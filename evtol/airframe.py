@@ -1,0 +1,200 @@
+"""Airframe parameters: a validated, frozen dataclass loaded from a TOML file.
+
+Every field carries its unit, allowed range and a one-line description in its dataclass metadata
+(RotorPy's habit: every parameter has a unit and a source; the source lives in the TOML file).
+Derived quantities (total mass, inertia, hover speed, hover power, hover input) are properties, so
+they can never disagree with the primary numbers.
+
+Frames: body FRD (x forward, y right, z down). Motor numbering is the paper's (Fig. 1):
+1 front-right, 2 front-left, 3 mid-right, 4 mid-left, 5 rear-right, 6 rear-left.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+N_ROTORS = 6
+MOTOR_NAMES = ("front-right", "front-left", "mid-right", "mid-left", "rear-right", "rear-left")
+
+
+class AirframeError(ValueError):
+    """An airframe file or value is invalid; the message names the key."""
+
+
+def _p(section: str, unit: str, lo: float, hi: float, doc: str, shape: tuple[int, ...] = ()) -> Any:
+    return field(metadata={"section": section, "unit": unit, "min": lo, "max": hi, "doc": doc, "shape": shape})
+
+
+@dataclass(frozen=True)
+class Airframe:
+    """Physical parameters of the six-rotor aircraft (SI units; see the TOML file for sources)."""
+
+    body_mass_kg: float = _p("mass", "kg", 1.0, 1e5, "rigid-body mass without rotors")
+    rotor_mass_kg: float = _p("mass", "kg", 0.0, 1e3, "mass of one rotor assembly")
+    gravity_m_s2: float = _p("mass", "m/s^2", 0.0, 30.0, "gravitational acceleration")
+    body_roll_kg_m2: float = _p("inertia", "kg m^2", 1e-3, 1e7, "body inertia about x_B (roll)")
+    body_pitch_kg_m2: float = _p("inertia", "kg m^2", 1e-3, 1e7, "body inertia about y_B (pitch)")
+    body_yaw_kg_m2: float = _p("inertia", "kg m^2", 1e-3, 1e7, "body inertia about z_B (yaw)")
+    rotor_inplane_kg_m2: float = _p("inertia", "kg m^2", 0.0, 1e4, "rotor inertia about a diameter")
+    rotor_spin_kg_m2: float = _p("inertia", "kg m^2", 1e-6, 1e4, "rotor spin inertia I_p (eq. 11)")
+    position_frd_m: tuple[tuple[float, float, float], ...] = _p(
+        "rotors", "m", -100.0, 100.0, "rotor hub positions from the CG, FRD", (N_ROTORS, 3)
+    )
+    spin_direction: tuple[int, ...] = _p(
+        "rotors", "1", -1, 1, "+1 clockwise from above (spin along +z_B), -1 counter-clockwise", (N_ROTORS,)
+    )
+    diameter_m: float = _p("rotors", "m", 0.01, 50.0, "rotor diameter D")
+    thrust_coefficient_N_s2: float = _p("rotors", "N/(rad/s)^2", 1e-9, 1e3, "thrust T = k_T n^2")
+    resistant_coefficient_1_rad: float = _p("rotors", "1/rad", 1e-9, 10.0, "K of eq. (12): ndot = -K n^2 + u")
+    peak_power_ratio: float = _p("motors", "1", 0.1, 10.0, "healthy motor peak power / hover power")
+    torque_cap_ratio: float = _p("motors", "1", 0.1, 10.0, "motor torque limit / hover torque")
+    air_density_kg_m3: float = _p("aero", "kg/m^3", 0.0, 5.0, "air density")
+    drag_area_frd_m2: tuple[float, float, float] = _p(
+        "aero", "m^2", 0.0, 1e3, "drag coefficient x area per body axis", (3,)
+    )
+    rotor_inertia_in_body: int = _p("effects", "1", 0, 1, "rotor masses and inertias in the body inertia")
+    gyroscopic_moments: int = _p("effects", "1", 0, 1, "rotor gyroscopic moments")
+    torque_reaction: int = _p("effects", "1", 0, 1, "motor torque reaction on the body")
+    body_drag: int = _p("effects", "1", 0, 1, "quadratic body drag")
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            _check_value(f, getattr(self, f.name))
+        if any(s not in (-1, 1) for s in self.spin_direction):
+            raise AirframeError("spin_direction: every entry must be +1 or -1")
+        if sum(self.spin_direction) != 0:
+            raise AirframeError("spin_direction: as many clockwise as counter-clockwise rotors are needed")
+
+    # ---- derived quantities -------------------------------------------------------------
+    @property
+    def total_mass_kg(self) -> float:
+        """Body plus six rotors, kg."""
+        return self.body_mass_kg + N_ROTORS * self.rotor_mass_kg
+
+    @property
+    def rotor_positions_m(self) -> np.ndarray:
+        """Hub positions, shape (6, 3), FRD, m."""
+        return np.array(self.position_frd_m, dtype=float)
+
+    @property
+    def spin(self) -> np.ndarray:
+        """Spin directions, shape (6,), +1 clockwise from above."""
+        return np.array(self.spin_direction, dtype=float)
+
+    @property
+    def inertia_kg_m2(self) -> np.ndarray:
+        """Inertia about the CG in FRD, shape (3, 3): body plus (optionally) the rotors as rigid bodies."""
+        J = np.diag([self.body_roll_kg_m2, self.body_pitch_kg_m2, self.body_yaw_kg_m2]).astype(float)
+        if self.rotor_inertia_in_body:
+            Jr = np.diag([self.rotor_inplane_kg_m2, self.rotor_inplane_kg_m2, self.rotor_spin_kg_m2])
+            for r in self.rotor_positions_m:
+                J += Jr + self.rotor_mass_kg * (float(r @ r) * np.eye(3) - np.outer(r, r))
+        return J
+
+    @property
+    def hover_speed_rad_s(self) -> float:
+        """Healthy hover rotor speed n_h = sqrt(m g / (6 k_T)), rad/s (100.7 for the paper's aircraft)."""
+        return math.sqrt(self.total_mass_kg * self.gravity_m_s2 / (N_ROTORS * self.thrust_coefficient_N_s2))
+
+    @property
+    def hover_input_rad_s2(self) -> float:
+        """Hover propeller acceleration input u_h = K n_h^2, rad/s^2 (eq. 12 at equilibrium)."""
+        return self.resistant_coefficient_1_rad * self.hover_speed_rad_s**2
+
+    @property
+    def hover_power_W(self) -> float:
+        """Shaft power of one rotor in healthy hover, P_h = I_p K n_h^3, W (eq. 10-11)."""
+        return self.rotor_spin_kg_m2 * self.resistant_coefficient_1_rad * self.hover_speed_rad_s**3
+
+    @property
+    def torque_cap_input_rad_s2(self) -> float:
+        """Largest propeller acceleration input any motor can give (torque cap / I_p), rad/s^2."""
+        return self.torque_cap_ratio * self.hover_input_rad_s2
+
+    def replace(self, **changes: Any) -> Airframe:
+        """A validated copy with some fields changed (for perturbed plants and studies)."""
+        return dataclasses.replace(self, **changes)
+
+
+def _check_value(f: dataclasses.Field, value: Any) -> None:
+    meta = f.metadata
+    shape = meta["shape"]
+    arr = np.asarray(value, dtype=float) if not isinstance(value, str) else None
+    if arr is None or arr.shape != shape:
+        raise AirframeError(f"{f.name}: expected shape {shape or 'scalar'}, got {value!r}")
+    if not np.all(np.isfinite(arr)):
+        raise AirframeError(f"{f.name}: must be finite, got {value!r}")
+    if np.any(arr < meta["min"]) or np.any(arr > meta["max"]):
+        raise AirframeError(
+            f"{f.name}: {value!r} outside [{meta['min']}, {meta['max']}] {meta['unit']} ({meta['doc']})"
+        )
+
+
+def _freeze(value: Any) -> Any:
+    if isinstance(value, list):
+        return tuple(_freeze(v) for v in value)
+    return value
+
+
+def airframe_from_dict(data: dict[str, Any], origin: str = "<dict>") -> Airframe:
+    """Build an Airframe from the parsed TOML structure {section: {key: {value, unit, source}}}.
+
+    Unknown sections or keys, keys in the wrong section, a missing key, a unit that differs from
+    the one the field expects, or an out-of-range value raise AirframeError naming the key.
+    """
+    fields = {f.name: f for f in dataclasses.fields(Airframe)}
+    values: dict[str, Any] = {}
+    for section, entries in data.items():
+        if not isinstance(entries, dict):
+            raise AirframeError(f"{origin}: [{section}] must be a table")
+        for key, entry in entries.items():
+            name = f"{section}.{key}"
+            if key not in fields or fields[key].metadata["section"] != section:
+                raise AirframeError(f"{origin}: unknown key {name}")
+            if not isinstance(entry, dict) or "value" not in entry:
+                raise AirframeError(f"{origin}: {name} must be a table with value, unit and source")
+            extra = set(entry) - {"value", "unit", "source"}
+            if extra:
+                raise AirframeError(f"{origin}: {name} has unknown fields {sorted(extra)}")
+            unit = entry.get("unit")
+            if unit is not None and unit != fields[key].metadata["unit"]:
+                raise AirframeError(f"{origin}: {name} unit {unit!r}, expected {fields[key].metadata['unit']!r}")
+            values[key] = _freeze(entry["value"])
+    missing = sorted(set(fields) - set(values))
+    if missing:
+        raise AirframeError(f"{origin}: missing keys {missing}")
+    try:
+        return Airframe(**values)
+    except AirframeError as exc:
+        raise AirframeError(f"{origin}: {exc}") from None
+
+
+def load_airframe(path: str | Path | None = None) -> Airframe:
+    """Load an airframe TOML file; None loads the packaged paper aircraft (hexa_evtol.toml)."""
+    if path is None:
+        text = resources.files("evtol.data").joinpath("hexa_evtol.toml").read_text()
+        origin = "hexa_evtol.toml"
+    else:
+        text = Path(path).read_text()
+        origin = str(path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise AirframeError(f"{origin}: {exc}") from None
+    return airframe_from_dict(data, origin)
+
+
+def parameter_table() -> list[dict[str, Any]]:
+    """Rows (name, section, unit, min, max, description) for docs generation."""
+    return [
+        {"name": f.name, **{k: f.metadata[k] for k in ("section", "unit", "min", "max", "doc")}}
+        for f in dataclasses.fields(Airframe)
+    ]

@@ -1,0 +1,256 @@
+"""Nonlinear six-rotor dynamics f(s, u, p) and the plant's fixed-step integrator.
+
+Equations (docs/model.md has them written out with sources):
+
+- Rotor spin, eq. (12): ndot_i = -K n_i^2 + u_i, u_i = motor torque / I_p (rad/s^2).
+- Thrust T_i = k_T n_i^2 along -z_B at the hub r_i; body moment r_i x (0, 0, -T_i).
+- Yaw: the motor torque reaction -I_p s_i u_i on the body about z_B (s_i = +1 clockwise from above);
+  with ``torque_reaction`` off, the quasi-steady aerodynamic torque -I_p K s_i n_i^2 instead.
+- Rotor angular momentum h_r = I_p sum_i s_i n_i e_z; gyroscopic moment -w x h_r.
+- Rigid body (FRD): m (vdot + w x v) = F, J wdot + w x (J w + h_r) = M; gravity m R_NB^T g e_z.
+- Quadratic body drag per body axis: -0.5 rho CdA_j v_j |v_j|.
+- Kinematics: pdot_N = R_NB v_B, qdot = 0.5 q (x) (0, w).
+
+The rotor spin equation is the paper's eq. (12) exactly: the small coupling of body yaw
+acceleration into the rotor's relative speed (I_p / J_zz ~ 4e-4) is neglected, as the paper does.
+
+Motor / ESC power limit, eq. (13)-(14): u_i in [0, u_max_i], u_max_i = min(P_avail_i / (I_p n_i),
+u_cap). The limit is applied inside every integrator stage, so a power-limited rotor decays
+exactly along eq. (12) toward n_f = n_h r^(1/3).
+
+Parameters are packed once into a float64 vector (``pack_params``) so the compiled code takes
+plain arrays. Shapes: s (19,), x (18,), u (6,), p (N_PARAMS,).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from evtol.airframe import Airframe
+from evtol.frames import N_PLANT_STATES, design_to_plant, plant_rate_to_design, quat_to_dcm
+
+# Parameter-vector layout.
+P_MASS = 0
+P_G = 1
+P_J = 2  # 9 entries, row-major
+P_JINV = 11  # 9 entries
+P_KT = 20
+P_K = 21
+P_IP = 22
+P_R = 23  # 18 entries, rotor i at P_R + 3 i
+P_SPIN = 41  # 6 entries
+P_DRAG = 47  # 3 entries: 0.5 rho CdA per body axis (0 when drag is off)
+P_GYRO = 50
+P_REACTION = 51
+P_UCAP = 52
+P_PHOVER = 53
+N_PARAMS = 54
+
+
+def pack_params(af: Airframe, *, gravity: bool = True, drag: bool | None = None) -> np.ndarray:
+    """Parameter vector (N_PARAMS,) for the compiled dynamics.
+
+    ``gravity=False`` and ``drag=False`` exist for invariant tests (a torque-free tumbling body).
+    """
+    p = np.zeros(N_PARAMS)
+    J = af.inertia_kg_m2
+    p[P_MASS] = af.total_mass_kg
+    p[P_G] = af.gravity_m_s2 if gravity else 0.0
+    p[P_J : P_J + 9] = J.ravel()
+    p[P_JINV : P_JINV + 9] = np.linalg.inv(J).ravel()
+    p[P_KT] = af.thrust_coefficient_N_s2
+    p[P_K] = af.resistant_coefficient_1_rad
+    p[P_IP] = af.rotor_spin_kg_m2
+    p[P_R : P_R + 18] = af.rotor_positions_m.ravel()
+    p[P_SPIN : P_SPIN + 6] = af.spin
+    use_drag = bool(af.body_drag) if drag is None else drag
+    if use_drag:
+        p[P_DRAG : P_DRAG + 3] = 0.5 * af.air_density_kg_m3 * np.asarray(af.drag_area_frd_m2)
+    p[P_GYRO] = float(af.gyroscopic_moments)
+    p[P_REACTION] = float(af.torque_reaction)
+    p[P_UCAP] = af.torque_cap_input_rad_s2
+    p[P_PHOVER] = af.hover_power_W
+    return p
+
+
+@njit(cache=True)
+def plant_derivative(s: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """sdot (19,) = f(s, u, p): plant state s (19,), applied propeller accelerations u (6,) rad/s^2.
+
+    Complex-step safe (no abs on differentiated quantities): complex128 s or u give complex sdot.
+    """
+    sd = np.empty(N_PLANT_STATES, dtype=s.dtype)
+    vx, vy, vz = s[3], s[4], s[5]
+    q = s[6:10]
+    wx, wy, wz = s[10], s[11], s[12]
+    R = quat_to_dcm(q)
+    m = p[P_MASS]
+    g = p[P_G]
+    kT = p[P_KT]
+    K = p[P_K]
+    Ip = p[P_IP]
+
+    # Rotors: thrust, moments, angular momentum, spin dynamics.
+    Fz = 0.0 * vx
+    Mx = 0.0 * vx
+    My = 0.0 * vx
+    Mz = 0.0 * vx
+    hz = 0.0 * vx
+    for i in range(6):
+        n = s[13 + i]
+        T = kT * n * n
+        rx = p[P_R + 3 * i]
+        ry = p[P_R + 3 * i + 1]
+        Fz = Fz - T
+        # r x (0, 0, -T) = (-ry T, rx T, 0)
+        Mx = Mx - ry * T
+        My = My + rx * T
+        spin = p[P_SPIN + i]
+        if p[P_REACTION] > 0.5:
+            Mz = Mz - Ip * spin * u[i]
+        else:
+            Mz = Mz - Ip * K * spin * n * n
+        hz = hz + Ip * spin * n
+        sd[13 + i] = -K * n * n + u[i]
+    if p[P_GYRO] < 0.5:
+        hz = 0.0 * hz
+
+    # Body drag, quadratic per axis: -c v |v| written as -c v^2 sign(Re v) (complex-step safe).
+    cx, cy, cz = p[P_DRAG], p[P_DRAG + 1], p[P_DRAG + 2]
+    Fx = -cx * vx * vx * (1.0 if vx.real >= 0 else -1.0)
+    Fy = -cy * vy * vy * (1.0 if vy.real >= 0 else -1.0)
+    Fz = Fz - cz * vz * vz * (1.0 if vz.real >= 0 else -1.0)
+
+    # Gravity in the body frame: R^T (0, 0, m g).
+    Fx = Fx + m * g * R[2, 0]
+    Fy = Fy + m * g * R[2, 1]
+    Fz = Fz + m * g * R[2, 2]
+
+    # Translational: vdot = F/m - w x v.
+    sd[3] = Fx / m - (wy * vz - wz * vy)
+    sd[4] = Fy / m - (wz * vx - wx * vz)
+    sd[5] = Fz / m - (wx * vy - wy * vx)
+
+    # Rotational: J wdot = M - w x (J w + h_r).
+    Hx = p[P_J + 0] * wx + p[P_J + 1] * wy + p[P_J + 2] * wz
+    Hy = p[P_J + 3] * wx + p[P_J + 4] * wy + p[P_J + 5] * wz
+    Hz = p[P_J + 6] * wx + p[P_J + 7] * wy + p[P_J + 8] * wz + hz
+    tx = Mx - (wy * Hz - wz * Hy)
+    ty = My - (wz * Hx - wx * Hz)
+    tz = Mz - (wx * Hy - wy * Hx)
+    sd[10] = p[P_JINV + 0] * tx + p[P_JINV + 1] * ty + p[P_JINV + 2] * tz
+    sd[11] = p[P_JINV + 3] * tx + p[P_JINV + 4] * ty + p[P_JINV + 5] * tz
+    sd[12] = p[P_JINV + 6] * tx + p[P_JINV + 7] * ty + p[P_JINV + 8] * tz
+
+    # Kinematics.
+    sd[0] = R[0, 0] * vx + R[0, 1] * vy + R[0, 2] * vz
+    sd[1] = R[1, 0] * vx + R[1, 1] * vy + R[1, 2] * vz
+    sd[2] = R[2, 0] * vx + R[2, 1] * vy + R[2, 2] * vz
+    qw, qx, qy, qz = q[0], q[1], q[2], q[3]
+    sd[6] = 0.5 * (-qx * wx - qy * wy - qz * wz)
+    sd[7] = 0.5 * (qw * wx + qy * wz - qz * wy)
+    sd[8] = 0.5 * (qw * wy - qx * wz + qz * wx)
+    sd[9] = 0.5 * (qw * wz + qx * wy - qy * wx)
+    return sd
+
+
+@njit(cache=True)
+def design_derivative(x: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """xdot (18,) of the Table 3 design vector x (18,) under applied inputs u (6,) (Euler kinematics).
+
+    The same physics as ``plant_derivative``; used by trim and linearization.
+    """
+    s = design_to_plant(x)
+    return plant_rate_to_design(x, plant_derivative(s, u, p))
+
+
+@njit(cache=True)
+def input_limit(n: np.ndarray, p_avail_W: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """u_max (6,) rad/s^2 from rotor speeds n (6,) and available motor powers (6,) W, eq. (14).
+
+    u_max_i = min(P_avail_i / (I_p n_i), u_cap): power-limited above the corner speed,
+    torque-limited below it (finite as n -> 0). Zero available power gives u_max = 0.
+    """
+    out = np.empty(6)
+    ucap = p[P_UCAP]
+    Ip = p[P_IP]
+    for i in range(6):
+        ni = n[i]
+        if p_avail_W[i] <= 0.0:
+            out[i] = 0.0
+        elif ni * ucap * Ip <= p_avail_W[i]:
+            out[i] = ucap
+        else:
+            out[i] = p_avail_W[i] / (Ip * ni)
+    return out
+
+
+@njit(cache=True)
+def esc_apply(u_cmd: np.ndarray, n: np.ndarray, p_avail_W: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Applied inputs (6,): the commanded u clipped to [0, u_max(n, P_avail)]."""
+    umax = input_limit(n, p_avail_W, p)
+    out = np.empty(6)
+    for i in range(6):
+        out[i] = min(max(u_cmd[i], 0.0), umax[i])
+    return out
+
+
+@njit(cache=True)
+def _stage(s, u_cmd, p_avail_W, p):
+    u = esc_apply(u_cmd, s[13:19], p_avail_W, p)
+    return plant_derivative(s, u, p)
+
+
+@njit(cache=True)
+def rk4_step(s: np.ndarray, u_cmd: np.ndarray, p_avail_W: np.ndarray, p: np.ndarray, dt: float) -> np.ndarray:
+    """One classical Runge-Kutta step of dt seconds; ESC limits applied in every stage.
+
+    Rotor speeds are kept non-negative and the quaternion is renormalized after the step.
+    """
+    k1 = _stage(s, u_cmd, p_avail_W, p)
+    k2 = _stage(s + 0.5 * dt * k1, u_cmd, p_avail_W, p)
+    k3 = _stage(s + 0.5 * dt * k2, u_cmd, p_avail_W, p)
+    k4 = _stage(s + dt * k3, u_cmd, p_avail_W, p)
+    out = s + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    nq = np.sqrt(out[6] ** 2 + out[7] ** 2 + out[8] ** 2 + out[9] ** 2)
+    out[6:10] = out[6:10] / nq
+    for i in range(13, 19):
+        if out[i] < 0.0:
+            out[i] = 0.0
+    return out
+
+
+@njit(cache=True)
+def euler_step(s: np.ndarray, u_cmd: np.ndarray, p_avail_W: np.ndarray, p: np.ndarray, dt: float) -> np.ndarray:
+    """Explicit Euler step (for the integrator comparison in bench/integrators.py only)."""
+    out = s + dt * _stage(s, u_cmd, p_avail_W, p)
+    nq = np.sqrt(out[6] ** 2 + out[7] ** 2 + out[8] ** 2 + out[9] ** 2)
+    out[6:10] = out[6:10] / nq
+    for i in range(13, 19):
+        if out[i] < 0.0:
+            out[i] = 0.0
+    return out
+
+
+@njit(cache=True)
+def simulate_hold(
+    s0: np.ndarray, u_cmd: np.ndarray, p_avail_W: np.ndarray, p: np.ndarray, dt: float, n_steps: int
+) -> np.ndarray:
+    """Open-loop run with constant commands: states (n_steps + 1, 19), row 0 = s0."""
+    out = np.empty((n_steps + 1, N_PLANT_STATES))
+    out[0] = s0
+    s = s0.copy()
+    for k in range(n_steps):
+        s = rk4_step(s, u_cmd, p_avail_W, p, dt)
+        out[k + 1] = s
+    return out
+
+
+def hover_state(af: Airframe, altitude_m: float = 0.0) -> np.ndarray:
+    """Plant state (19,) of steady healthy hover, level, heading north, at altitude_m above origin."""
+    s = np.zeros(N_PLANT_STATES)
+    s[2] = -altitude_m
+    s[6] = 1.0
+    s[13:19] = af.hover_speed_rad_s
+    return s

@@ -1,0 +1,126 @@
+"""The LPV model family of the paper (eq. 2-5) for each failed motor.
+
+For a failed motor m the family holds discrete models at rho = 1, 2, 3, 4. Grid point rho_i is
+the trim at remaining power r_i = (4 - rho_i) / 3, i.e. 100%, 66.7%, 33.3% and 0%: with the failed
+rotor at n_f = n_h r^(1/3), eq. (3) gives rho(n_f) = 1 + 3 (1 - r) exactly, so the model at rho = i
+is the equilibrium whose failed-rotor speed maps to rho = i. (The paper labels these 100/66/33% and
+its Table 2 uses 0.66 and 0.33, which sit at rho = 2.02 and 3.01; see docs/model.md.)
+
+Between grid points A, B, x0 and u0 are interpolated affinely in rho (eq. 4):
+A(rho) = A_i + (rho - i) (A_{i+1} - A_i). rho outside [1, 4] is clamped and reported.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from evtol.airframe import N_ROTORS, Airframe
+from evtol.dynamics import pack_params
+from evtol.linearize import discretize_zoh, jacobians
+from evtol.trim import trim
+
+RHO_MIN = 1.0
+RHO_MAX = 4.0
+RHO_GRID = (1.0, 2.0, 3.0, 4.0)
+
+
+def power_of_rho(rho: float) -> float:
+    """Remaining power fraction r whose equilibrium has scheduling parameter rho: r = (4 - rho) / 3."""
+    return (4.0 - rho) / 3.0
+
+
+def rho_from_speed(n_rad_s: float, hover_speed_rad_s: float) -> tuple[float, bool]:
+    """Eq. (3): rho = 1 + 3 (1 - (n / n_h)^3), clamped to [1, 4]. Returns (rho, clamped)."""
+    rho = 1.0 + 3.0 * (1.0 - (n_rad_s / hover_speed_rad_s) ** 3)
+    if not np.isfinite(rho):
+        return RHO_MIN, True
+    if rho < RHO_MIN:
+        return RHO_MIN, True
+    if rho > RHO_MAX:
+        return RHO_MAX, True
+    return float(rho), False
+
+
+@dataclass(frozen=True)
+class LPVPoint:
+    """The LPV model evaluated at one rho (eq. 4-5). Shapes: A (18, 18), B (18, 6), x0 (18,), u0 (6,)."""
+
+    rho: float
+    clamped: bool
+    A: np.ndarray
+    B: np.ndarray
+    x0: np.ndarray
+    u0: np.ndarray
+
+
+@dataclass(frozen=True)
+class LPVFamily:
+    """Discrete LTI models at the rho grid for one failed motor.
+
+    Shapes: rho_grid (G,), A (G, 18, 18), B (G, 18, 6), x0 (G, 18), u0 (G, 6); G = 4.
+    """
+
+    motor: int
+    dt_s: float
+    rho_grid: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    x0: np.ndarray
+    u0: np.ndarray
+    Ac: np.ndarray = field(repr=False)
+    Bc: np.ndarray = field(repr=False)
+
+    def evaluate(self, rho: float) -> LPVPoint:
+        """A(rho), B(rho), x0(rho), u0(rho) by affine interpolation between neighbours (eq. 4)."""
+        clamped = False
+        if not np.isfinite(rho) or rho < self.rho_grid[0]:
+            rho, clamped = float(self.rho_grid[0]), True
+        elif rho > self.rho_grid[-1]:
+            rho, clamped = float(self.rho_grid[-1]), True
+        i = int(np.searchsorted(self.rho_grid, rho, side="right") - 1)
+        i = min(max(i, 0), len(self.rho_grid) - 2)
+        w = (rho - self.rho_grid[i]) / (self.rho_grid[i + 1] - self.rho_grid[i])
+        return LPVPoint(
+            rho=float(rho),
+            clamped=clamped,
+            A=self.A[i] + w * (self.A[i + 1] - self.A[i]),
+            B=self.B[i] + w * (self.B[i + 1] - self.B[i]),
+            x0=self.x0[i] + w * (self.x0[i + 1] - self.x0[i]),
+            u0=self.u0[i] + w * (self.u0[i + 1] - self.u0[i]),
+        )
+
+
+def build_family(af: Airframe, motor: int, dt_s: float = 1e-3, rho_grid=RHO_GRID) -> LPVFamily:
+    """Trim, linearize and discretize (ZOH, dt_s) at every rho of the grid for failed motor 1..6."""
+    if not 1 <= motor <= N_ROTORS:
+        raise ValueError(f"motor must be 1..{N_ROTORS}, got {motor}")
+    p = pack_params(af)
+    As, Bs, Acs, Bcs, x0s, u0s = [], [], [], [], [], []
+    for rho in rho_grid:
+        t = trim(af, motor, power_of_rho(rho))
+        Ac, Bc = jacobians(t.x0, t.u0, p)
+        A, B = discretize_zoh(Ac, Bc, dt_s)
+        As.append(A)
+        Bs.append(B)
+        Acs.append(Ac)
+        Bcs.append(Bc)
+        x0s.append(t.x0)
+        u0s.append(t.u0)
+    return LPVFamily(
+        motor=motor,
+        dt_s=dt_s,
+        rho_grid=np.asarray(rho_grid, dtype=float),
+        A=np.array(As),
+        B=np.array(Bs),
+        x0=np.array(x0s),
+        u0=np.array(u0s),
+        Ac=np.array(Acs),
+        Bc=np.array(Bcs),
+    )
+
+
+def build_all_families(af: Airframe, dt_s: float = 1e-3) -> dict[int, LPVFamily]:
+    """Families for every motor 1..6, keyed by motor number."""
+    return {m: build_family(af, m, dt_s) for m in range(1, N_ROTORS + 1)}
