@@ -1,0 +1,83 @@
+"""Failure status and the rho scheduler of eq. (3); time-varying input limits of eq. (14).
+
+Inputs:  a ``FailureStatus`` (which motor lost power and how much is left: from the scenario while
+         the failure is assumed known, from the fault detector otherwise) and the measured rotor
+         speeds n (6,) rad/s.
+Outputs: rho in [1, 4] (eq. 3, clamped, with a flag) and the input bounds u in [0, u_max] (6,)
+         rad/s^2 for every rotor, healthy and failed (eq. 13-14).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from evtol.airframe import N_ROTORS, Airframe
+from evtol.dynamics import input_limit, pack_params
+from evtol.lpv import rho_from_speed
+
+
+@dataclass(frozen=True)
+class FailureStatus:
+    """Which motor has lost power (1..6, None = healthy) and the remaining fraction of hover power.
+
+    ``power_fraction`` is r of eq. (13): the failed motor can deliver r x P_h.
+    """
+
+    motor: int | None = None
+    power_fraction: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.motor is not None and not (isinstance(self.motor, int) and 1 <= self.motor <= N_ROTORS):
+            raise ValueError(f"FailureStatus.motor must be 1..{N_ROTORS} or None, got {self.motor!r}")
+        if not math.isfinite(self.power_fraction) or not 0.0 <= self.power_fraction <= 1.0:
+            raise ValueError(f"FailureStatus.power_fraction must be in [0, 1], got {self.power_fraction!r}")
+
+    @property
+    def failed(self) -> bool:
+        return self.motor is not None
+
+
+HEALTHY = FailureStatus()
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """rho and input limits for one control step. u_max has shape (6,), rad/s^2."""
+
+    rho: float
+    rho_clamped: bool
+    u_max: np.ndarray
+
+
+class RhoScheduler:
+    """rho (eq. 3) from the failed rotor's measured speed, and u_max (eq. 14) for all rotors.
+
+    Uses the autopilot's own airframe copy (never the plant's): hover speed n_h, hover power P_h,
+    the healthy peak power and the torque cap.
+    """
+
+    def __init__(self, airframe: Airframe) -> None:
+        self._af = airframe
+        self._p = pack_params(airframe)
+        self._n_h = airframe.hover_speed_rad_s
+        self._p_peak_W = airframe.peak_power_ratio * airframe.hover_power_W
+
+    def available_power_W(self, status: FailureStatus) -> np.ndarray:
+        """Believed available power per motor, W, shape (6,)."""
+        p = np.full(N_ROTORS, self._p_peak_W)
+        if status.motor is not None:
+            p[status.motor - 1] = status.power_fraction * self._af.hover_power_W
+        return p
+
+    def schedule(self, status: FailureStatus, rotor_speed_rad_s: np.ndarray) -> Schedule:
+        """rho and u_max for the measured rotor speeds (6,) under ``status``."""
+        n = np.asarray(rotor_speed_rad_s, dtype=float)
+        if status.motor is None:
+            rho, clamped = 1.0, False
+        else:
+            rho, clamped = rho_from_speed(float(n[status.motor - 1]), self._n_h)
+        u_max = input_limit(np.maximum(n, 0.0), self.available_power_W(status), self._p)
+        return Schedule(rho=rho, rho_clamped=clamped, u_max=u_max)

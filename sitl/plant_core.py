@@ -1,0 +1,195 @@
+"""The plant as a pure stepping core (no sockets, no clock): rigid body + six rotor/motor/ESC models.
+
+Inputs (each 1 ms step):  u_cmd (6,) propeller-acceleration commands, rad/s^2 (from the ESC bus).
+Outputs:                  the plant state s (19,) and Table 3 vector x (18,); ESC telemetry
+                          (rotor speed, shaft power, limit flags); the simulated time.
+State:                    s, the step index k, the failure schedule, the last applied inputs.
+
+Two plants share the interface: ``NonlinearPlant`` (the real physics, evtol.dynamics, RK4 at 1 ms)
+and ``LpvPlant`` (the LPV model of eq. (4) itself, for the paper's Fig. 5 "LPV model" curve).
+A non-finite command is never applied: it is counted and the previous command is held.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from evtol.airframe import N_ROTORS, Airframe
+from evtol.dynamics import P_UCAP, esc_apply, hover_state, input_limit, pack_params, rk4_step
+from evtol.frames import design_to_plant, plant_to_design
+from evtol.lpv import LPVFamily, build_family, rho_from_speed
+from sitl.esc import MotorFailure, available_power_W
+
+FLAG_POWER_LIMIT = 1
+FLAG_TORQUE_LIMIT = 2
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Initial condition and failure schedule of a run.
+
+    ``pitch_rate_rad_s`` / ``roll_rate_rad_s``: the gust of the paper's cases (body rates at t = 0).
+    """
+
+    airframe: Airframe
+    dt_s: float = 1e-3
+    failures: tuple[MotorFailure, ...] = ()
+    pitch_rate_rad_s: float = 0.0
+    roll_rate_rad_s: float = 0.0
+    altitude_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("dt_s", "pitch_rate_rad_s", "roll_rate_rad_s", "altitude_m"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"PlantConfig.{name} must be finite")
+        if not 0 < self.dt_s <= 0.01:
+            raise ValueError(f"PlantConfig.dt_s must be in (0, 0.01] s, got {self.dt_s}")
+
+
+@dataclass(frozen=True)
+class EscTelemetry:
+    """What the six ESCs report for one step. Arrays have shape (6,)."""
+
+    step: int
+    rotor_speed_rad_s: np.ndarray
+    power_W: np.ndarray
+    u_applied_rad_s2: np.ndarray
+    flags: np.ndarray
+
+
+@dataclass
+class PlantCounters:
+    steps: int = 0
+    bad_commands: int = 0
+
+
+@dataclass
+class _Common:
+    config: PlantConfig
+    failures: list[MotorFailure] = field(default_factory=list)
+    k: int = 0
+    u_cmd: np.ndarray = field(default_factory=lambda: np.zeros(N_ROTORS))
+    u_applied: np.ndarray = field(default_factory=lambda: np.zeros(N_ROTORS))
+    flags: np.ndarray = field(default_factory=lambda: np.zeros(N_ROTORS, dtype=int))
+    counters: PlantCounters = field(default_factory=PlantCounters)
+
+
+class NonlinearPlant:
+    """The nonlinear six-rotor plant of evtol.dynamics with ESC power limits and failures."""
+
+    def __init__(self, config: PlantConfig) -> None:
+        self.config = config
+        self.af = config.airframe
+        self.p = pack_params(self.af)
+        self.s = hover_state(self.af, config.altitude_m)
+        self.s[10] = config.roll_rate_rad_s
+        self.s[11] = config.pitch_rate_rad_s
+        self._c = _Common(config, list(config.failures))
+        self._c.u_cmd[:] = self.af.hover_input_rad_s2
+        self._c.u_applied[:] = self.af.hover_input_rad_s2
+
+    # ---- interface shared with LpvPlant ------------------------------------------------------
+    @property
+    def t_s(self) -> float:
+        return self._c.k * self.config.dt_s
+
+    @property
+    def k(self) -> int:
+        return self._c.k
+
+    @property
+    def counters(self) -> PlantCounters:
+        return self._c.counters
+
+    def design_state(self) -> np.ndarray:
+        """Table 3 vector x (18,)."""
+        return plant_to_design(self.s)
+
+    def rotor_speeds(self) -> np.ndarray:
+        return self.s[13:19].copy()
+
+    def available_power_W(self) -> np.ndarray:
+        return available_power_W(self.af, tuple(self._c.failures), self.t_s)
+
+    def input_limit(self) -> np.ndarray:
+        """The true u_max (6,) at this instant (eq. 14 with the real remaining power)."""
+        return input_limit(self.s[13:19], self.available_power_W(), self.p)
+
+    def inject(self, failure: MotorFailure) -> None:
+        """Add a failure (its at_s is absolute simulated time)."""
+        self._c.failures.append(failure)
+
+    def restore(self, motor: int) -> None:
+        """Remove every failure of ``motor`` (MAV_CMD_INJECT_FAILURE type OK)."""
+        self._c.failures = [f for f in self._c.failures if f.motor != motor]
+
+    def telemetry(self) -> EscTelemetry:
+        n = self.s[13:19].copy()
+        u = self._c.u_applied.copy()
+        return EscTelemetry(self._c.k, n, self.af.rotor_spin_kg_m2 * u * n, u, self._c.flags.copy())
+
+    def step(self, u_cmd: np.ndarray) -> None:
+        """Advance one dt with commands u_cmd (6,). Non-finite commands are refused (previous held)."""
+        u_cmd = self._accept(u_cmd)
+        p_avail = self.available_power_W()
+        self._c.u_applied = esc_apply(u_cmd, self.s[13:19], p_avail, self.p)
+        self._c.flags = _flags(u_cmd, self.s[13:19], p_avail, self.p)
+        self.s = rk4_step(self.s, u_cmd, p_avail, self.p, self.config.dt_s)
+        self._c.k += 1
+        self._c.counters.steps += 1
+
+    def _accept(self, u_cmd: np.ndarray) -> np.ndarray:
+        u = np.asarray(u_cmd, dtype=float)
+        if u.shape != (N_ROTORS,) or not np.all(np.isfinite(u)):
+            self._c.counters.bad_commands += 1
+            return self._c.u_cmd
+        self._c.u_cmd = u.copy()
+        return self._c.u_cmd
+
+
+def _flags(u_cmd: np.ndarray, n: np.ndarray, p_avail: np.ndarray, p: np.ndarray) -> np.ndarray:
+    umax = input_limit(n, p_avail, p)
+    out = np.zeros(N_ROTORS, dtype=int)
+    limited = u_cmd > umax
+    ucap = p[P_UCAP]
+    out[limited & (umax < ucap)] |= FLAG_POWER_LIMIT
+    out[limited & (umax >= ucap)] |= FLAG_TORQUE_LIMIT
+    return out
+
+
+class LpvPlant(NonlinearPlant):
+    """The affine LPV model of eq. (4) used as the plant (the paper's Fig. 5 comparison).
+
+    x(k+1) = x0(rho) + A(rho) (x(k) - x0(rho)) + B(rho) (u(k) - u0(rho)), rho from the failed
+    rotor's speed (eq. 3), u the ESC-limited input. Built from the plant's own airframe.
+    """
+
+    def __init__(self, config: PlantConfig, family: LPVFamily | None = None) -> None:
+        super().__init__(config)
+        motors = {f.motor for f in config.failures}
+        if len(motors) > 1:
+            raise ValueError("the LPV plant models one failed motor")
+        self.motor = motors.pop() if motors else 1
+        self.family = family or build_family(self.af, self.motor, config.dt_s)
+        self.x = plant_to_design(self.s)
+
+    def design_state(self) -> np.ndarray:
+        return self.x.copy()
+
+    def step(self, u_cmd: np.ndarray) -> None:
+        u_cmd = self._accept(u_cmd)
+        n = self.x[12:18]
+        p_avail = self.available_power_W()
+        u = esc_apply(u_cmd, n, p_avail, self.p)
+        self._c.u_applied = u
+        self._c.flags = _flags(u_cmd, n, p_avail, self.p)
+        rho, _ = rho_from_speed(float(n[self.motor - 1]), self.af.hover_speed_rad_s)
+        m = self.family.evaluate(rho)
+        self.x = m.x0 + m.A @ (self.x - m.x0) + m.B @ (u - m.u0)
+        self.x[12:18] = np.maximum(self.x[12:18], 0.0)
+        self.s = design_to_plant(self.x)
+        self._c.k += 1
+        self._c.counters.steps += 1
