@@ -3,8 +3,8 @@
 Inputs:  a ``FailureStatus`` (which motor lost power and how much is left: from the scenario while
          the failure is assumed known, from the fault detector otherwise) and the measured rotor
          speeds n (6,) rad/s.
-Outputs: rho in [1, 4] (eq. 3, clamped, with a flag) and the input bounds u in [0, u_max] (6,)
-         rad/s^2 for every rotor, healthy and failed (eq. 13-14).
+Outputs: rho in [1, rho(r)] (eq. 3, clamped to the failure's own equilibrium, with a flag) and
+         the input bounds u in [0, u_max] (6,) rad/s^2 for every rotor, healthy and failed (eq. 13-14).
 """
 
 from __future__ import annotations
@@ -79,5 +79,12 @@ class RhoScheduler:
             rho, clamped = 1.0, False
         else:
             rho, clamped = rho_from_speed(float(n[status.motor - 1]), self._n_h)
+            # The failed motor's own equilibrium bounds the schedule: a rotor slower than
+            # n_h r^(1/3) is the controller's choice, not the failure. Without this cap the schedule
+            # rides down the continuum of trims (x0 and u0 follow the slowing rotor, which slows it
+            # further) toward rho = 4; see docs/model.md, "Scheduling".
+            rho_eq = 1.0 + 3.0 * (1.0 - status.power_fraction)
+            if rho > rho_eq:
+                rho, clamped = rho_eq, True
         u_max = input_limit(np.maximum(n, 0.0), self.available_power_W(status), self._p)
         return Schedule(rho=rho, rho_clamped=clamped, u_max=u_max)

@@ -72,6 +72,9 @@ class Airframe:
             raise AirframeError("spin_direction: every entry must be +1 or -1")
         if sum(self.spin_direction) != 0:
             raise AirframeError("spin_direction: as many clockwise as counter-clockwise rotors are needed")
+        for name in _SWITCHES:
+            if getattr(self, name) not in (0, 1):
+                raise AirframeError(f"{name}: a model switch must be 0 (off) or 1 (on), got {getattr(self, name)!r}")
 
     # ---- derived quantities -------------------------------------------------------------
     @property
@@ -124,12 +127,18 @@ class Airframe:
         return dataclasses.replace(self, **changes)
 
 
+_SWITCHES = ("rotor_inertia_in_body", "gyroscopic_moments", "torque_reaction", "body_drag")
+
+
 def _check_value(f: dataclasses.Field, value: Any) -> None:
     meta = f.metadata
     shape = meta["shape"]
-    arr = np.asarray(value, dtype=float) if not isinstance(value, str) else None
+    try:
+        arr = np.asarray(value, dtype=float) if not isinstance(value, str) else None
+    except (TypeError, ValueError):  # ragged nesting or non-numeric entries
+        arr = None
     if arr is None or arr.shape != shape:
-        raise AirframeError(f"{f.name}: expected shape {shape or 'scalar'}, got {value!r}")
+        raise AirframeError(f"{f.name}: expected numbers of shape {shape or 'scalar'}, got {value!r}")
     if not np.all(np.isfinite(arr)):
         raise AirframeError(f"{f.name}: must be finite, got {value!r}")
     if np.any(arr < meta["min"]) or np.any(arr > meta["max"]):

@@ -58,8 +58,18 @@ def run_cli(main: Callable[[], int]) -> int:
     try:
         return main()
     except CliError as exc:
-        prog = sys.argv[0].rsplit("/", 1)[-1]
+        prog = _prog_name()
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
+
+
+def _prog_name() -> str:
+    """'python -m pkg.mod' for module runs, else the script name."""
+    main = sys.modules.get("__main__")
+    spec = getattr(main, "__spec__", None)
+    if spec is not None and spec.name:
+        name = spec.name.removesuffix(".__main__")
+        return f"python -m {name}"
+    return sys.argv[0].rsplit("/", 1)[-1]

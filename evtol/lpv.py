@@ -85,10 +85,12 @@ class LPVFamily:
         return LPVPoint(
             rho=float(rho),
             clamped=clamped,
-            A=self.A[i] + w * (self.A[i + 1] - self.A[i]),
-            B=self.B[i] + w * (self.B[i + 1] - self.B[i]),
-            x0=self.x0[i] + w * (self.x0[i + 1] - self.x0[i]),
-            u0=self.u0[i] + w * (self.u0[i + 1] - self.u0[i]),
+            # (1 - w) M_i + w M_{i+1} is eq. (4)'s A_i + (rho - i)(A_{i+1} - A_i) rearranged so that it is
+            # bit-exact at both ends (w = 0 and w = 1), including the last grid point rho = 4.
+            A=(1.0 - w) * self.A[i] + w * self.A[i + 1],
+            B=(1.0 - w) * self.B[i] + w * self.B[i + 1],
+            x0=(1.0 - w) * self.x0[i] + w * self.x0[i + 1],
+            u0=(1.0 - w) * self.u0[i] + w * self.u0[i + 1],
         )
 
 

@@ -1,0 +1,214 @@
+"""Reproduce the paper's experiments and write docs/results.md with figures (python -m gcs_tools report).
+
+Runs fig5 (nonlinear and LPV plant), cases 1-6 with the adaptive MPC and case 3 with the conventional
+MPC, for each controller preset, in process (sitl.run.run_case). Everything in results.md is measured
+by this run; the paper's numbers are quoted from its Table 5 and text.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from evtol import plots
+
+# Paper Table 5 (RMSE with zero references; rates in deg/s) and its peak-power rows.
+PAPER_TABLE5 = {
+    "case1": {"failed": "N/A", "power": "N/A", "peak_rotor": "FL/FR", "peak_pct": 108.9, "vx": 0.0, "vy": 0.0913,
+              "vz": 0.0, "pitch": 0.5800, "roll": 0.0, "yaw": 0.0, "sum": 0.6720},
+    "case2": {"failed": "FR", "power": "66%", "peak_rotor": "FL", "peak_pct": 131.4, "vx": 0.0010, "vy": 0.0933,
+              "vz": 0.0124, "pitch": 0.5870, "roll": 0.0044, "yaw": 0.2031, "sum": 0.9013},
+    "case3": {"failed": "FR", "power": "33%", "peak_rotor": "FL", "peak_pct": 158.1, "vx": 0.0015, "vy": 0.0968,
+              "vz": 0.0283, "pitch": 0.5962, "roll": 0.0063, "yaw": 0.3041, "sum": 1.0333},
+    "case3_mpc": {"failed": "FR", "power": "33%", "peak_rotor": "FL", "peak_pct": 158.1, "vx": 0.0108,
+                  "vy": 0.1003, "vz": 0.0301, "pitch": 0.5814, "roll": 0.1308, "yaw": 0.2791, "sum": 1.1325},
+    "case4": {"failed": "ML", "power": "33%", "peak_rotor": "FL/FR", "peak_pct": 154.0, "vx": 0.0, "vy": 0.0937,
+              "vz": 0.0228, "pitch": 0.5873, "roll": 0.0, "yaw": 0.0, "sum": 0.7038},
+    "case5": {"failed": "ML", "power": "33%", "peak_rotor": "FR/RL", "peak_pct": 154.4, "vx": 0.0, "vy": 0.3170,
+              "vz": 0.0233, "pitch": 1.0650, "roll": 0.0, "yaw": 0.0, "sum": 1.4054},
+    "case6": {"failed": "ML", "power": "33%", "peak_rotor": "FL", "peak_pct": 156.0, "vx": 0.0917, "vy": 0.0952,
+              "vz": 0.0237, "pitch": 0.5902, "roll": 0.5903, "yaw": 0.1609, "sum": 1.5520},
+}
+PAPER_MAX_VY = {"case1": 0.208, "case2": 0.213, "case3": 0.22}
+PAPER_FIG5_PEAK_VZ = {"nonlinear": 0.127, "lpv": 0.119}
+TAGS = ("FR", "FL", "MR", "ML", "RR", "RL")
+RUNS = [("fig5", "ampc", "nonlinear"), ("fig5", "ampc", "lpv"), ("case1", "ampc", "nonlinear"),
+        ("case2", "ampc", "nonlinear"), ("case3", "ampc", "nonlinear"), ("case3", "mpc", "nonlinear"),
+        ("case4", "ampc", "nonlinear"), ("case5", "ampc", "nonlinear"), ("case6", "ampc", "nonlinear")]
+
+
+@dataclass
+class Suite:
+    preset: str
+    results: dict  # key (case, controller, plant) -> RunResult
+    metrics: dict  # same key -> metrics dict
+
+
+def run_suite(preset: str, duration_s: float | None = None, log=print) -> Suite:
+    from sitl.run import run_case
+
+    results, mets = {}, {}
+    for case, ctl, plant in RUNS:
+        res, m = run_case(case, ctl, plant, duration_s, preset)
+        results[(case, ctl, plant)] = res
+        mets[(case, ctl, plant)] = m
+        log(f"  {preset:>10} {case:>5} {ctl:>4} {plant:>9}: rmse sum {m['rmse']['sum']:.4f} "
+            f"peak {m['peak_motor_power_pct']:.1f}% recovered {m['recovered']} ({m['wall_s']:.1f} s)")
+    return Suite(preset, results, mets)
+
+
+def _key(case: str, ctl: str = "ampc", plant: str = "nonlinear") -> tuple[str, str, str]:
+    return (case, ctl, plant)
+
+
+def _table5(s: Suite) -> list[str]:
+    cols = [("case1", "ampc"), ("case2", "ampc"), ("case3", "ampc"), ("case3", "mpc"), ("case4", "ampc"),
+            ("case5", "ampc"), ("case6", "ampc")]
+    head = "| | " + " | ".join(f"#{c[-1]} ({'AMPC' if k == 'ampc' else 'MPC'})" for c, k in cols) + " |"
+    lines = [head, "|---" * (len(cols) + 1) + "|"]
+
+    def paper(c, k):
+        return PAPER_TABLE5["case3_mpc" if (c == "case3" and k == "mpc") else c]
+
+    def row(label, fn):
+        lines.append(f"| {label} | " + " | ".join(fn(c, k) for c, k in cols) + " |")
+
+    row("peak power rotor (paper)", lambda c, k: paper(c, k)["peak_rotor"])
+    row("peak power rotor (ours)", lambda c, k: TAGS[s.metrics[_key(c, k)]["peak_power_motor"] - 1])
+    row("peak motor power % (paper)", lambda c, k: f"{paper(c, k)['peak_pct']:.1f}")
+    row("peak motor power % (ours)", lambda c, k: f"{s.metrics[_key(c, k)]['peak_motor_power_pct']:.1f}")
+    for label, pk, ok in [("V_x", "vx", "vx_m_s"), ("V_y", "vy", "vy_m_s"), ("V_z", "vz", "vz_m_s"),
+                          ("pitch rate", "pitch", "pitch_rate_deg_s"), ("roll rate", "roll", "roll_rate_deg_s"),
+                          ("yaw rate", "yaw", "yaw_rate_deg_s"), ("Sum", "sum", "sum")]:
+        row(f"{label} (paper)", lambda c, k, pk=pk: f"{paper(c, k)[pk]:.4f}")
+        row(f"**{label} (ours)**", lambda c, k, ok=ok: f"{s.metrics[_key(c, k)]['rmse'][ok]:.4f}")
+    return lines
+
+
+def _claims(s: Suite) -> list[tuple[str, bool, str]]:
+    m = s.metrics
+    r = s.results
+    out = []
+    cases = ["case1", "case2", "case3", "case4", "case5", "case6"]
+    settle = {c: m[_key(c)]["settle_time_s"] for c in cases}
+    rec = all(m[_key(c)]["recovered"] for c in cases + ["fig5"])
+    out.append(("Every case recovers within 10 s (all rigid-body velocities settle)", rec,
+                ", ".join(f"{c}: " + (f"{settle[c]:.2f} s" if settle[c] is not None else "not settled")
+                          for c in cases)))
+    f5 = m[_key("fig5")]
+    f5l = m[_key("fig5", "ampc", "lpv")]
+    out.append(("fig5: V_z converges within 5 s", f5["settle_time_s"] is not None and f5["settle_time_s"] <= 5.0,
+                f"settle {f5['settle_time_s']:.2f} s" if f5["settle_time_s"] is not None else "not settled"))
+    out.append(("fig5: peak |V_z| of the order of the paper's 0.127 m/s (rigid body) and 0.119 m/s (LPV)",
+                0.1 * 0.127 <= f5["max_abs_vz_m_s"] <= 10 * 0.127,
+                f"ours {f5['max_abs_vz_m_s']:.3f} m/s (nonlinear), {f5l['max_abs_vz_m_s']:.3f} m/s (LPV plant)"))
+    rel = abs(f5["max_abs_vz_m_s"] - f5l["max_abs_vz_m_s"]) / max(f5["max_abs_vz_m_s"], 1e-12)
+    out.append(("fig5: LPV-plant and nonlinear-plant runs differ little (paper: 0.119 vs 0.127 m/s, 6%)",
+                rel < 0.25, f"peak |V_z| differs by {100 * rel:.1f}%; RMSE sums {f5['rmse']['sum']:.4f} vs "
+                f"{f5l['rmse']['sum']:.4f}"))
+    n = r[_key("fig5")].x[:, 12:18]
+    d16 = float(np.max(np.abs(n[:, 0] - n[:, 5])))
+    out.append(("fig5: rotors 1 (FR) and 6 (RL) stay together", d16 < 2.0,
+                f"max |n1 - n6| = {d16:.2f} rad/s (final {abs(n[-1, 0] - n[-1, 5]):.3f} rad/s)"))
+    a3, c3 = m[_key("case3")]["rmse"]["sum"], m[_key("case3", "mpc")]["rmse"]["sum"]
+    out.append(("Adaptive beats conventional MPC on case 3 (paper: 8.77% lower RMSE sum)", a3 < c3,
+                f"AMPC {a3:.4f} vs MPC {c3:.4f}: {100 * (1 - a3 / c3):.2f}% lower"))
+    pk = [m[_key(c)]["peak_motor_power_pct"] for c in ("case1", "case2", "case3")]
+    out.append(("Peak motor power grows with severity, case 1 -> 3", pk[0] < pk[1] < pk[2],
+                " -> ".join(f"{p:.1f}%" for p in pk)))
+    vz = [m[_key(c)]["rmse"]["vz_m_s"] for c in ("case1", "case2", "case3")]
+    out.append(("V_z oscillation grows with severity, case 1 -> 3", vz[0] < vz[1] < vz[2],
+                "V_z RMSE " + " -> ".join(f"{v:.4f}" for v in vz)))
+    yw = [m[_key(c)]["rmse"]["yaw_rate_deg_s"] for c in ("case1", "case2", "case3")]
+    out.append(("Yaw oscillation grows with severity, none in case 1", yw[0] < 1e-3 and yw[0] < yw[1] < yw[2],
+                "yaw-rate RMSE " + " -> ".join(f"{v:.4f}" for v in yw) + " deg/s"))
+    vy = [m[_key(c)]["max_abs_vy_m_s"] for c in ("case1", "case2", "case3")]
+    out.append(("Max forward speed V_y grows slightly, case 1 -> 3 (paper 0.208, 0.213, 0.22 m/s)",
+                vy[0] <= vy[1] <= vy[2], " -> ".join(f"{v:.3f}" for v in vy) + " m/s"))
+    rr = [m[_key(c)]["rmse"]["roll_rate_deg_s"] for c in ("case4", "case5")]
+    yy = [m[_key(c)]["rmse"]["yaw_rate_deg_s"] for c in ("case4", "case5")]
+    r3 = m[_key("case3")]["rmse"]
+    out.append(("Cases 4, 5 (mid-left failure, pitch gust): roll and yaw oscillations eliminated compared with "
+                "cases 2, 3 (below 10% of case 3's)",
+                max(rr) < 0.1 * r3["roll_rate_deg_s"] and max(yy) < 0.1 * r3["yaw_rate_deg_s"],
+                f"roll-rate RMSE {rr[0]:.4f}, {rr[1]:.4f} (case 3 {r3['roll_rate_deg_s']:.4f}); yaw-rate RMSE "
+                f"{yy[0]:.4f}, {yy[1]:.4f} (case 3 {r3['yaw_rate_deg_s']:.4f}) deg/s"))
+    p6 = m[_key("case6")]["peak_power_motor"]
+    out.append(("Case 6: the front-left rotor works hardest", p6 == 2, f"peak power on motor {p6} ({TAGS[p6 - 1]})"))
+    rt = m[_key("case3")]["wall_s"]
+    out.append(("A 20 s run with the nonlinear model faster than real time (paper: 12 s in MATLAB)",
+                m[_key("case3")]["realtime_factor"] > 1.0, f"case 3: {rt:.2f} s wall"))
+    return out
+
+
+def _figures(s: Suite, figdir: Path) -> list[Path]:
+    r = s.results
+    p = s.preset
+    figdir.mkdir(parents=True, exist_ok=True)
+    out = []
+    f5, f5l = r[_key("fig5")], r[_key("fig5", "ampc", "lpv")]
+    out.append(plots.plot_vertical([("rigid-body model", f5.t_s, f5.x), ("LPV model", f5l.t_s, f5l.x)],
+                                   figdir / f"fig5_vertical_{p}.png", f"Fig. 5: FR motor 100% -> 33% ({p})"))
+    out.append(plots.plot_velocities([(c, r[_key(c)].t_s, r[_key(c)].x) for c in ("case1", "case2", "case3")],
+                                     figdir / f"fig6_velocities_{p}.png", f"Fig. 6: cases 1-3 ({p})"))
+    out.append(plots.plot_velocities([(c, r[_key(c)].t_s, r[_key(c)].x) for c in ("case4", "case5", "case6")],
+                                     figdir / f"fig7_velocities_{p}.png", f"Fig. 7: cases 4-6 ({p})"))
+    out.append(plots.plot_rotor_speeds([(c, r[_key(c)].t_s, r[_key(c)].x[:, 12:18]) for c in ("case1", "case3")],
+                                       figdir / f"fig8_rotors_case1_case3_{p}.png", f"Fig. 8 left: cases 1, 3 ({p})"))
+    out.append(plots.plot_rotor_speeds([("case6", r[_key("case6")].t_s, r[_key("case6")].x[:, 12:18])],
+                                       figdir / f"fig8_rotors_case6_{p}.png", f"Fig. 8 right: case 6 ({p})"))
+    a, c = r[_key("case3")], r[_key("case3", "mpc")]
+    out.append(plots.plot_velocities([("AMPC", a.t_s, a.x), ("MPC", c.t_s, c.x)],
+                                     figdir / f"fig9_velocities_ampc_mpc_{p}.png", f"Fig. 9: case 3 AMPC vs MPC ({p})"))
+    out.append(plots.plot_rates_with_refs([("AMPC", a.t_s, a.x, a.ref), ("MPC", c.t_s, c.x, c.ref)],
+                                          figdir / f"fig9_rates_ampc_mpc_{p}.png", f"Fig. 9 right: rates ({p})"))
+    out.append(plots.plot_rotor_speeds([("AMPC", a.t_s, a.x[:, 12:18]), ("MPC", c.t_s, c.x[:, 12:18])],
+                                       figdir / f"fig10_rotors_ampc_mpc_{p}.png", f"Fig. 10: AMPC vs MPC ({p})"))
+    return out
+
+
+def write_report(suites: list[Suite], docs: Path, command: str) -> Path:
+    figdir = docs / "figures"
+    lines = [
+        "# Results against the paper",
+        "",
+        f"Generated by `{command}` on {time.strftime('%Y-%m-%d')} ({platform.machine()}, Python "
+        f"{platform.python_version()}). Every number below is measured by that run; the paper's are quoted from "
+        "its Table 5 and text. RMSE as in Table 5: zero references over the whole 20 s run, speeds in m/s, "
+        "rates in deg/s, Sum = the plain sum of the six.",
+        "",
+        "Two controller presets are reported: `paper` is Table 4 exactly; `calibrated` scales the pitch- and "
+        "roll-rate weights by 0.003 (see `autopilot/presets/calibrated.toml` and `bench/calibrate.py`). The paper's "
+        "airframe geometry and aerodynamic coefficients are not published, so our plant (docs/model.md) is a "
+        "reconstruction; the paper's weights were calibrated on its own plant.",
+        "",
+        "Settling band for `settle_time_s`: |V| <= 0.02 m/s and |rate| <= 0.2 deg/s on every axis from then on. "
+        "`recovered`: settled within 10 s, altitude loss <= 1 m, tilt <= 15 deg, no non-finite value.",
+        "",
+    ]
+    for s in suites:
+        lines += [f"## Preset `{s.preset}`", "", "### Table 5", ""] + _table5(s) + [""]
+        lines += ["### Recovery", "", "| run | settle s | altitude loss m | max abs Vy m/s | max abs Vz m/s | "
+                  "recovered | QP failures | solve median ms | solve p99 ms |", "|---|---|---|---|---|---|---|---|---|"]
+        for k, m in s.metrics.items():
+            st = "-" if m["settle_time_s"] is None else f"{m['settle_time_s']:.2f}"
+            lines.append(f"| {k[0]} {k[1]} {k[2]} | {st} | {m['altitude_loss_m']:.3f} | {m['max_abs_vy_m_s']:.3f} | "
+                         f"{m['max_abs_vz_m_s']:.3f} | {m['recovered']} | {m['qp_failures']} | "
+                         f"{m['solve_ms']['median']:.3f} | {m['solve_ms']['p99']:.3f} |")
+        lines += ["", "### The paper's claims", "", "| claim | holds | evidence |", "|---|---|---|"]
+        for claim, ok, ev in _claims(s):
+            lines.append(f"| {claim} | {'holds' if ok else '**does not hold**'} | {ev} |")
+        lines += ["", "### Figures", ""]
+        for path in _figures(s, figdir):
+            lines.append(f"![{path.stem}](figures/{path.name})")
+        lines.append("")
+    out = docs / "results.md"
+    out.write_text("\n".join(lines) + "\n")
+    (docs / "results.json").write_text(json.dumps(
+        {s.preset: {"/".join(k): m for k, m in s.metrics.items()} for s in suites}, indent=1) + "\n")
+    return out

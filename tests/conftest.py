@@ -1,0 +1,61 @@
+"""Shared fixtures: the packaged airframe, its parameter vector, trims and LPV families.
+
+Everything here is session-scoped and deterministic: the numba kernels compile (or load from the
+__pycache__ cache) once per process, and the trims and families are built once for all test files.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evtol.airframe import Airframe, load_airframe
+from evtol.dynamics import pack_params
+from evtol.lpv import LPVFamily, build_family
+from evtol.trim import Trim, trim
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def airframe() -> Airframe:
+    """The paper's aircraft from the packaged hexa_evtol.toml."""
+    return load_airframe()
+
+
+@pytest.fixture(scope="session")
+def params(airframe: Airframe) -> np.ndarray:
+    """Packed parameter vector (N_PARAMS,) with every model effect as the TOML sets it."""
+    return pack_params(airframe)
+
+
+@pytest.fixture(scope="session")
+def healthy_trim(airframe: Airframe) -> Trim:
+    """The healthy hover (r = 1), all rotors at n_h = 100.7 rad/s."""
+    return trim(airframe, None, 1.0)
+
+
+@pytest.fixture(scope="session")
+def family_motor1(airframe: Airframe) -> LPVFamily:
+    """LPV family for a front-right (motor 1) failure at rho = 1, 2, 3, 4, ZOH at 1 ms."""
+    return build_family(airframe, 1)
+
+
+@pytest.fixture(scope="session")
+def family_motor4(airframe: Airframe) -> LPVFamily:
+    """LPV family for a mid-left (motor 4) failure at rho = 1, 2, 3, 4, ZOH at 1 ms."""
+    return build_family(airframe, 4)
+
+
+@pytest.fixture(scope="session")
+def venv_python() -> str:
+    """The interpreter running the tests (the project's .venv under `make test`)."""
+    return sys.executable
+
+
+@pytest.fixture(scope="session")
+def repo_root() -> Path:
+    return REPO_ROOT
