@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -17,7 +18,7 @@ from autopilot.controller import HoverController
 from autopilot.scheduler import HEALTHY, FailureStatus
 from evtol.airframe import Airframe
 from evtol.lpv import LPVFamily
-from sitl.plant_core import LpvPlant, NonlinearPlant, PlantConfig
+from sitl.plant_core import EscTelemetry, LpvPlant, NonlinearPlant, PlantConfig
 from sitl.scenario import Scenario
 
 # Settling band for settle_time_s: every rigid-body velocity inside it from then on.
@@ -53,6 +54,7 @@ class RunResult:
     wall_s: float
     qp_failures: int
     fallback_steps: int
+    statuses: tuple[FailureStatus, ...] = ()
 
 
 def scenario_status(scenario: Scenario, t_s: float) -> FailureStatus:
@@ -64,18 +66,31 @@ def scenario_status(scenario: Scenario, t_s: float) -> FailureStatus:
     return FailureStatus(f.motor, f.power)
 
 
-def make_plant(scenario: Scenario, airframe: Airframe, kind: str = "nonlinear", family: LPVFamily | None = None):
+def make_plant(scenario: Scenario, airframe: Airframe, kind: str = "nonlinear", family: LPVFamily | None = None,
+               **extra):
+    """The plant of a scenario: its failures and initial body rates; ``extra`` adds PlantConfig fields."""
     cfg = PlantConfig(
         airframe=airframe,
         failures=scenario.failures,
         pitch_rate_rad_s=math.radians(scenario.pitch_rate_deg_s),
         roll_rate_rad_s=math.radians(scenario.roll_rate_deg_s),
+        **extra,
     )
     if kind == "nonlinear":
         return NonlinearPlant(cfg)
     if kind == "lpv":
         return LpvPlant(cfg, family)
     raise ValueError(f"unknown plant {kind!r}; valid: nonlinear, lpv")
+
+
+class StatusSource(Protocol):
+    """Where the controller's FailureStatus comes from (the fault detector implements this).
+
+    ``update`` is called once per step, before the controller, with the simulated time, the command
+    sent on the previous step (6,) and the ESC telemetry of the step just taken (None at k = 0).
+    """
+
+    def update(self, t_s: float, u_cmd_prev: np.ndarray, telemetry: EscTelemetry | None) -> FailureStatus: ...
 
 
 def run_closed_loop(
@@ -86,13 +101,19 @@ def run_closed_loop(
     plant: str = "nonlinear",
     duration_s: float | None = None,
     controller_name: str = "ampc",
+    status_source: StatusSource | None = None,
+    plant_config: dict | None = None,
 ) -> RunResult:
-    """Run the scenario for duration_s (default: the scenario's) and record everything."""
+    """Run the scenario for duration_s (default: the scenario's) and record everything.
+
+    ``status_source`` None uses the scenario's known failure (the paper's assumption); otherwise
+    it is asked every step (a fault detector). ``plant_config`` adds PlantConfig fields (noise, seed).
+    """
     dur = scenario.duration_s if duration_s is None else duration_s
     fam = controller.families.get(scenario.failures[0].motor) if (plant == "lpv" and scenario.failures) else None
     if plant == "lpv" and plant_airframe is not controller.airframe:
         fam = None
-    pl = make_plant(scenario, plant_airframe, plant, fam)
+    pl = make_plant(scenario, plant_airframe, plant, fam, **(plant_config or {}))
     dt = pl.config.dt_s
     K = int(round(dur / dt))
     t = np.arange(K + 1) * dt
@@ -108,10 +129,17 @@ def run_closed_loop(
     ph = plant_airframe.hover_power_W
     Ip = plant_airframe.rotor_spin_kg_m2
     perf = time.perf_counter
+    statuses = []
     wall0 = perf()
+    u_prev = np.full(6, plant_airframe.hover_input_rad_s2)
+    telem = None
     for k in range(K + 1):
         x = pl.design_state()
-        status = scenario_status(scenario, k * dt)
+        if status_source is None:
+            status = scenario_status(scenario, k * dt)
+        else:
+            status = status_source.update(k * dt, u_prev, telem)
+        statuses.append(status)
         t0 = perf()
         out = controller.update(x, status)
         t1 = perf()
@@ -126,7 +154,9 @@ def run_closed_loop(
         REF[k] = out.dx_ref[2:6]
         if k < K:
             pl.step(out.u)
-            P[k] = 100.0 * Ip * pl.telemetry().u_applied_rad_s2 * x[12:18] / ph
+            u_prev = out.u
+            telem = pl.telemetry()
+            P[k] = 100.0 * Ip * telem.u_applied_rad_s2 * x[12:18] / ph
         else:
             P[k] = P[k - 1] if k > 0 else 100.0
     wall = perf() - wall0
@@ -148,6 +178,7 @@ def run_closed_loop(
         wall_s=wall,
         qp_failures=controller.counters.qp_failures,
         fallback_steps=controller.counters.fallback_steps,
+        statuses=tuple(statuses),
     )
 
 

@@ -40,9 +40,17 @@ class PlantConfig:
     pitch_rate_rad_s: float = 0.0
     roll_rate_rad_s: float = 0.0
     altitude_m: float = 0.0
+    #: ESC telemetry noise (1-sigma, white, seeded): rotor speed rad/s and shaft power W.
+    esc_speed_noise_rad_s: float = 0.0
+    esc_power_noise_W: float = 0.0
+    #: Seed of the plant's random generator (noise); same seed, same run, bit for bit.
+    seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("dt_s", "pitch_rate_rad_s", "roll_rate_rad_s", "altitude_m"):
+        if self.esc_speed_noise_rad_s < 0 or self.esc_power_noise_W < 0:
+            raise ValueError("PlantConfig noise levels must be >= 0")
+        for name in ("dt_s", "pitch_rate_rad_s", "roll_rate_rad_s", "altitude_m", "esc_speed_noise_rad_s",
+                     "esc_power_noise_W"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"PlantConfig.{name} must be finite")
         if not 0 < self.dt_s <= 0.01:
@@ -88,8 +96,10 @@ class NonlinearPlant:
         self.s[10] = config.roll_rate_rad_s
         self.s[11] = config.pitch_rate_rad_s
         self._c = _Common(config, list(config.failures))
+        self.rng = np.random.default_rng(config.seed)
         self._c.u_cmd[:] = self.af.hover_input_rad_s2
         self._c.u_applied[:] = self.af.hover_input_rad_s2
+        self._n_at_apply = self.s[13:19].copy()
 
     # ---- interface shared with LpvPlant ------------------------------------------------------
     @property
@@ -127,14 +137,26 @@ class NonlinearPlant:
         self._c.failures = [f for f in self._c.failures if f.motor != motor]
 
     def telemetry(self) -> EscTelemetry:
-        n = self.s[13:19].copy()
+        """ESC reports for the step just taken: speed and shaft power I_p u n (noisy if configured).
+
+        The rotor speed is the one at the start of the applied step (what the ESC measured while it
+        applied u), so power = speed x torque is consistent within one report.
+        """
+        n = self._n_at_apply.copy()
         u = self._c.u_applied.copy()
-        return EscTelemetry(self._c.k, n, self.af.rotor_spin_kg_m2 * u * n, u, self._c.flags.copy())
+        power = self.af.rotor_spin_kg_m2 * u * n
+        cfg = self.config
+        if cfg.esc_speed_noise_rad_s > 0:
+            n = n + self.rng.normal(0.0, cfg.esc_speed_noise_rad_s, N_ROTORS)
+        if cfg.esc_power_noise_W > 0:
+            power = power + self.rng.normal(0.0, cfg.esc_power_noise_W, N_ROTORS)
+        return EscTelemetry(self._c.k, n, power, u, self._c.flags.copy())
 
     def step(self, u_cmd: np.ndarray) -> None:
         """Advance one dt with commands u_cmd (6,). Non-finite commands are refused (previous held)."""
         u_cmd = self._accept(u_cmd)
         p_avail = self.available_power_W()
+        self._n_at_apply = self.s[13:19].copy()
         self._c.u_applied = esc_apply(u_cmd, self.s[13:19], p_avail, self.p)
         self._c.flags = _flags(u_cmd, self.s[13:19], p_avail, self.p)
         self.s = rk4_step(self.s, u_cmd, p_avail, self.p, self.config.dt_s)
@@ -182,6 +204,7 @@ class LpvPlant(NonlinearPlant):
     def step(self, u_cmd: np.ndarray) -> None:
         u_cmd = self._accept(u_cmd)
         n = self.x[12:18]
+        self._n_at_apply = n.copy()
         p_avail = self.available_power_W()
         u = esc_apply(u_cmd, n, p_avail, self.p)
         self._c.u_applied = u
