@@ -785,6 +785,10 @@ class TcpCanBus(can.BusABC):
                 wsel.select(remaining)
         return True
 
+    def fileno(self) -> int:
+        """The socket's descriptor, for a caller's own select() over several links (python-can API)."""
+        return self._live_socket().fileno()
+
     # ---- state ----------------------------------------------------------------------------------
     def _live_socket(self) -> socket.socket:
         if self._sock is None:

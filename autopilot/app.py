@@ -1,0 +1,291 @@
+"""The autopilot process shell: wires the flight-software cores to the plant's links.
+
+Inputs:  HIL link (MAVLink over TCP, client of the plant's 127.0.0.1:4560): ODOMETRY and HIL_SENSOR
+         every step, COMMAND_ACK for relayed commands. CAN motor bus (``evtol_tcp`` client of the
+         plant's hub 127.0.0.1:4561): ESCi_Status every step, ESCi_Electrical at 10 Hz.
+Outputs: six ESCi_Command frames per step (u rad/s^2 and the step they are for); HEARTBEATs and
+         relayed MAV_CMD_INJECT_FAILURE on the HIL link.
+Cores:   FaultDetector (ESC telemetry + own commands -> FailureStatus), HoverController (rho
+         scheduler, LPV model, reference compensation, MPC), and, once a ground station is
+         attached, the commander and the GCS endpoint.
+
+Step k is identified by ODOMETRY.time_usec = k * 1000 (1 ms steps, simulated time). The autopilot
+acts when it has the ODOMETRY and the six ESC statuses of step k, and always answers the newest
+complete step (stale steps are skipped and counted). Time inside the autopilot is the plant's
+simulated time; wall time is used only for reconnect back-off.
+
+Losing the plant link puts the autopilot in the FAILSAFE link state (reported, counted); it keeps
+retrying and resumes when the plant comes back.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import selectors
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from autopilot.controller import ControlOutput, HoverController
+from autopilot.scheduler import FailureStatus
+from evtol.frames import plant_to_design
+from evtol.wire import hil
+from evtol.wire.can_tcp import DEFAULT_PORT as CAN_PORT
+from evtol.wire.can_tcp import TcpCanBus
+from evtol.wire.hil import mavlink
+from evtol.wire.motor_bus import EscCommand, EscElectrical, EscStatus, MotorBusCodec, StepTracker
+
+DT_US = 1000
+
+
+class LinkState(enum.Enum):
+    CONNECTING = "connecting"
+    CONNECTED = "connected"
+    FAILSAFE = "failsafe"  # the plant link was lost; retrying
+
+
+@dataclass(frozen=True)
+class EscReport:
+    """ESC telemetry as the detector sees it (the EscTelemetry protocol of sitl.plant_core).
+
+    rotor_speed_rad_s is the speed the ESC reported one step earlier, i.e. while it applied the
+    torque whose power it reports now (so power = I_p u n holds within one report). u_applied is
+    unknown to the autopilot (NaN): an ESC reports speed and power, not the torque it applied.
+    """
+
+    step: int
+    rotor_speed_rad_s: np.ndarray
+    power_W: np.ndarray
+    u_applied_rad_s2: np.ndarray
+    flags: np.ndarray
+
+
+@dataclass
+class AutopilotCounters:
+    steps: int = 0
+    stale_steps_skipped: int = 0
+    connects: int = 0
+    link_losses: int = 0
+    can_frames_rejected: int = 0
+    status_lost: int = 0
+    status_duplicate: int = 0
+    hil_bad_data: int = 0
+    last_step: int = -1
+    events: list = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class AutopilotOptions:
+    host: str = "127.0.0.1"
+    hil_port: int = hil.HIL_PORT
+    can_port: int = CAN_PORT
+    reconnect_timeout_s: float = math.inf  # give up after this long without the plant (scripted runs)
+    quiet: bool = False
+
+
+class StatusSource:
+    """Protocol of the fault detector: update(t_s, u_cmd_prev (6,), telemetry) -> FailureStatus."""
+
+    def update(self, t_s: float, u_cmd_prev: np.ndarray, telemetry) -> FailureStatus:  # pragma: no cover
+        raise NotImplementedError
+
+
+class Autopilot:
+    """Links + cores. ``run()`` loops until the plant is gone for longer than the reconnect timeout."""
+
+    def __init__(self, controller: HoverController, detector: StatusSource, opts: AutopilotOptions,
+                 on_step: Callable[[float, np.ndarray, FailureStatus, ControlOutput], np.ndarray | None] | None = None,
+                 on_poll: Callable[[float], None] | None = None) -> None:
+        self.controller = controller
+        self.detector = detector
+        self.opts = opts
+        self.on_step = on_step
+        self.on_poll = on_poll
+        self.codec = MotorBusCodec()
+        self.tracker = StepTracker()
+        self.counters = AutopilotCounters()
+        self.link_state = LinkState.CONNECTING
+        self.hil: hil.MavStream | None = None
+        self.can: TcpCanBus | None = None
+        self._odom: dict[int, object] = {}
+        self._status: dict[int, dict[int, EscStatus]] = {}
+        self._n_prev: np.ndarray | None = None
+        self._u_prev = np.full(6, controller.airframe.hover_input_rad_s2)
+        self.status = FailureStatus()
+        self.now_s = 0.0
+        self.electrical: dict[int, EscElectrical] = {}
+        self.last_output: ControlOutput | None = None
+        self.last_x: np.ndarray | None = None
+        self._relay: dict[int, Callable[[int], None]] = {}
+        self._lost_since: float | None = None
+        self._sel: selectors.BaseSelector | None = None
+
+    def log(self, text: str) -> None:
+        if not self.opts.quiet:
+            print(f"[autopilot t={self.now_s:8.3f}] {text}", file=sys.stderr, flush=True)
+
+    # ---- links ---------------------------------------------------------------------------------
+    def _connect(self) -> bool:
+        try:
+            self.hil = hil.connect(self.opts.host, self.opts.hil_port, 1, hil.AUTOPILOT_COMPID)
+        except OSError:
+            return False
+        try:
+            self.can = TcpCanBus(f"{self.opts.host}:{self.opts.can_port}")
+        except can.CanError:
+            self.hil.close()
+            self.hil = None
+            return False
+        self.counters.connects += 1
+        self.tracker.reset()
+        self._odom.clear()
+        self._status.clear()
+        self._n_prev = None
+        self.link_state = LinkState.CONNECTED
+        self._lost_since = None
+        self.log("connected to the plant")
+        return True
+
+    def _lose(self, why: str) -> None:
+        if self.link_state is LinkState.CONNECTED:
+            self.counters.link_losses += 1
+            self.log(f"plant link lost ({why}): FAILSAFE, retrying")
+        self.link_state = LinkState.FAILSAFE if self.counters.connects else LinkState.CONNECTING
+        if self.hil is not None:
+            self.counters.hil_bad_data += self.hil.stats.bad_data
+            self.hil.close()
+        if self.can is not None:
+            try:
+                self.can.shutdown()
+            except Exception:
+                pass
+        self.hil = None
+        self.can = None
+        if self._sel is not None:
+            self._sel.close()
+            self._sel = None
+        if self._lost_since is None:
+            self._lost_since = time.monotonic()
+
+    def relay_failure(self, motor: int, failure_type: int, power: float | None,
+                      done: Callable[[int], None]) -> bool:
+        """Relay MAV_CMD_INJECT_FAILURE to the plant; ``done(result)`` is called with its ACK result."""
+        if self.hil is None:
+            return False
+        try:
+            self.hil.send(hil.inject_failure_command(hil.PLANT_SYSID, hil.PLANT_COMPID, motor, failure_type, power))
+        except hil.LinkClosedError as exc:
+            self._lose(str(exc))
+            return False
+        self._relay[mavlink.MAV_CMD_INJECT_FAILURE] = done
+        return True
+
+    # ---- the loop -------------------------------------------------------------------------------
+    def _wait(self, timeout_s: float) -> None:
+        """Block until the HIL or the CAN socket is readable (or timeout_s)."""
+        if self._sel is None:
+            self._sel = selectors.DefaultSelector()
+            self._sel.register(self.hil.fileno(), selectors.EVENT_READ)
+            self._sel.register(self.can.fileno(), selectors.EVENT_READ)
+        self._sel.select(timeout_s)
+
+    def _ingest(self) -> None:
+        assert self.hil is not None and self.can is not None
+        for m in self.hil.poll(0.0):
+            t = m.get_type()
+            if t == "ODOMETRY":
+                self._odom[int(m.time_usec) // DT_US] = m
+            elif t == "COMMAND_ACK":
+                cb = self._relay.pop(m.command, None)
+                if cb is not None:
+                    cb(int(m.result))
+        for f in self.can.recv_batch(0.0):
+            d = self.codec.decode(f)
+            if d is None:
+                self.counters.can_frames_rejected += 1
+                continue
+            if isinstance(d, EscStatus):
+                ev = self.tracker.observe(d.esc, d.step)
+                if ev.name == "DUPLICATE":
+                    self.counters.status_duplicate += 1
+                self._status.setdefault(d.step, {})[d.esc] = d
+            elif isinstance(d, EscElectrical):
+                self.electrical[d.esc] = d
+
+    def _ready_step(self) -> tuple[int, object, dict[int, EscStatus]] | None:
+        """The newest step with its ODOMETRY and all six statuses; older entries are dropped."""
+        ready = [k for k in self._odom if len(self._status.get(k, ())) == 6]
+        if not ready:
+            return None
+        k = max(ready)
+        odom, statuses = self._odom[k], self._status[k]
+        self.counters.stale_steps_skipped += sum(1 for j in self._odom if self.counters.last_step < j < k)
+        for j in [j for j in self._odom if j <= k]:
+            del self._odom[j]
+        for j in [j for j in self._status if j <= k]:
+            del self._status[j]
+        return k, odom, statuses
+
+    def _control(self, k: int, odom, statuses: dict[int, EscStatus]) -> None:
+        n = np.array([statuses[i].rotor_speed_rad_s for i in range(1, 7)])
+        power = np.array([statuses[i].power_W for i in range(1, 7)])
+        flags = np.array([statuses[i].flags for i in range(1, 7)])
+        self.now_s = k * DT_US * 1e-6
+        s = hil.plant_state_from_odometry(odom, n)
+        x = plant_to_design(s)
+        report = EscReport(k, self._n_prev if self._n_prev is not None else n, power, np.full(6, np.nan), flags)
+        self._n_prev = n
+        self.status = self.detector.update(self.now_s, self._u_prev, report if k > 0 else None)
+        out = self.controller.update(x, self.status)
+        u = out.u
+        if self.on_step is not None:
+            override = self.on_step(self.now_s, x, self.status, out)
+            if override is not None:
+                u = override
+        u = np.where(np.isfinite(u), u, 0.0)
+        self.last_output = out
+        self.last_x = x
+        frames = [self.codec.encode(EscCommand(i + 1, float(u[i]), k)) for i in range(6)]
+        self.can.send_batch(frames)
+        self._u_prev = u
+        self.counters.steps += 1
+        self.counters.last_step = k
+
+    def run(self, max_wall_s: float = math.inf) -> int:
+        wall0 = time.monotonic()
+        last_hb = -1.0
+        while time.monotonic() - wall0 < max_wall_s:
+            if self.hil is None:
+                if not self._connect():
+                    if self._lost_since is None:
+                        self._lost_since = time.monotonic()
+                    if time.monotonic() - self._lost_since > self.opts.reconnect_timeout_s:
+                        self.log("plant not reachable; exiting")
+                        return 0
+                    if self.on_poll is not None:
+                        self.on_poll(self.now_s)
+                    time.sleep(0.1)
+                    continue
+            try:
+                self._ingest()
+                ready = self._ready_step()
+                if ready is None:
+                    self._wait(0.05)
+                    self._ingest()
+                    ready = self._ready_step()
+                if ready is not None:
+                    self._control(*ready)
+                    if self.now_s - last_hb >= 1.0:
+                        self.hil.send(mavlink.MAVLink_heartbeat_message(
+                            mavlink.MAV_TYPE_HEXAROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, mavlink.MAV_STATE_ACTIVE, 3))
+                        last_hb = self.now_s
+                if self.on_poll is not None:
+                    self.on_poll(self.now_s)
+            except (hil.LinkClosedError, can.CanError) as exc:
+                self._lose(str(exc))
+        return 0

@@ -1,0 +1,459 @@
+"""python -m sitl.plant — the plant process: nonlinear six-rotor aircraft, ESCs, failures, links.
+
+Links (loopback only):
+  MAVLink 2 HIL, TCP server 127.0.0.1:4560 (PX4's simulator convention): sends HIL_SENSOR and
+  ODOMETRY every step with time_usec = simulated time; receives MAV_CMD_INJECT_FAILURE (relayed by
+  the autopilot) and answers COMMAND_ACK.
+  CAN motor bus, hub on 127.0.0.1:4561 (python-can interface ``evtol_tcp``): six ESC nodes receive
+  ESCi_Command (u, step) and send ESCi_Status (speed, power, flags, step) every step and
+  ESCi_Electrical every 100 steps. Frames are defined in evtol/wire/motor_bus.dbc.
+
+Timing (as PX4 SITL): lockstep by default — sensors for step k go out, the plant waits for the six
+command frames of step k, then steps 1 ms. ``--speed-factor F`` paces simulated time at F x wall
+clock (``max``: as fast as the processes go). ``--no-lockstep`` free-runs at 1 kHz of wall clock and
+counts every late command.
+
+Failures happen here, physically: ``--fail motor=1,power=0.33,at=0.0`` (repeatable) or a relayed
+MAV_CMD_INJECT_FAILURE (FAILURE_UNIT_SYSTEM_MOTOR; type OK restores, OFF = 0% power, WRONG with
+param4 = remaining power fraction; instance = motor 1..6, 0 = all).
+"""
+
+from __future__ import annotations
+
+import os
+
+# One BLAS thread: the matrices are small, and a spinning BLAS worker steals the core the other
+# process of the lockstep pair needs (measured: 0.23x -> 0.56x real time on case 3).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from evtol.airframe import AirframeError, load_airframe
+from evtol.cli import CliError, Parser, run_cli
+from evtol.dynamics import plant_derivative
+from evtol.wire import hil
+from evtol.wire.can_tcp import DEFAULT_PORT as CAN_PORT
+from evtol.wire.can_tcp import TcpCanHub
+from evtol.wire.hil import mavlink
+from evtol.wire.motor_bus import EscCommand, EscElectrical, EscStatus, MotorBusCodec, StepTracker
+from sitl.esc import FailureError, MotorFailure
+from sitl.plant_core import NonlinearPlant, PlantConfig
+from sitl.scenario import ScenarioError, load_scenario
+
+DT_S = 1e-3
+ELECTRICAL_EVERY = 100
+BUS_VOLTAGE_V = 800.0
+HEARTBEAT_EVERY = 1000
+
+
+@dataclass
+class PlantCounters:
+    steps: int = 0
+    commands_received: int = 0
+    commands_late: int = 0
+    commands_lost: int = 0
+    commands_duplicate: int = 0
+    commands_out_of_order: int = 0
+    frames_rejected: int = 0
+    deadline_misses: int = 0
+    hil_bad_data: int = 0
+    autopilot_disconnects: int = 0
+    injections: int = 0
+    jitter_us: list = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class PlantOptions:
+    host: str = "127.0.0.1"
+    hil_port: int = hil.HIL_PORT
+    can_port: int = CAN_PORT
+    lockstep: bool = True
+    speed_factor: float = 1.0  # math.inf = max
+    duration_s: float = math.inf
+    connect_timeout_s: float = 60.0
+    metrics_json: Path | None = None
+    record: Path | None = None
+    quiet: bool = False
+
+
+class PlantProcess:
+    """The shell around NonlinearPlant: HIL link, CAN hub with six ESC nodes, pacing, recording."""
+
+    def __init__(self, plant: NonlinearPlant, opts: PlantOptions) -> None:
+        self.plant = plant
+        self.opts = opts
+        self.af = plant.af
+        self.codec = MotorBusCodec()
+        self.tracker = StepTracker()
+        self.counters = PlantCounters()
+        self.hub = TcpCanHub(opts.host, opts.can_port)
+        self.bus = self.hub.local_bus()
+        self.server = hil.MavServer(opts.host, opts.hil_port)
+        self.link: hil.MavStream | None = None
+        self._u_last = np.full(6, self.af.hover_input_rad_s2)
+        self._pending: dict[int, dict[int, float]] = {}
+        self._rec: dict[str, list] = {"t_s": [], "x": [], "u": [], "u_max": [], "power_pct": []}
+        self._ph = self.af.hover_power_W
+
+    # ---- logging -------------------------------------------------------------------------------
+    def log(self, text: str) -> None:
+        if not self.opts.quiet:
+            print(f"[plant t={self.plant.t_s:8.3f}] {text}", file=sys.stderr, flush=True)
+
+    # ---- links ---------------------------------------------------------------------------------
+    def wait_for_autopilot(self, timeout_s: float) -> bool:
+        """Accept the autopilot's HIL connection and its CAN connection (bounded wait)."""
+        deadline = time.monotonic() + timeout_s
+        while self.link is None and time.monotonic() < deadline:
+            self.link = self.server.accept(0.05, hil.PLANT_SYSID, hil.PLANT_COMPID)
+            self.hub.poll(0.0)
+        if self.link is None:
+            return False
+        while self.hub.n_clients < 1 and time.monotonic() < deadline:
+            self.hub.poll(0.02)
+        if self.hub.n_clients < 1:
+            return False
+        self.log("autopilot connected")
+        return True
+
+    def _drop_link(self, why: str) -> None:
+        self.counters.autopilot_disconnects += 1
+        self.log(f"autopilot link lost ({why}); waiting for it to come back")
+        if self.link is not None:
+            self.counters.hil_bad_data += self.link.stats.bad_data
+            self.link.close()
+        self.link = None
+        self.tracker.reset()
+
+    def _handle_hil(self) -> None:
+        if self.link is None:
+            return
+        try:
+            msgs = self.link.poll(0.0)
+        except hil.LinkClosedError as exc:
+            self._drop_link(str(exc))
+            return
+        for m in msgs:
+            try:
+                if m.get_type() == "COMMAND_LONG":
+                    self._command(m)
+            except Exception as exc:  # one bad message never kills the link
+                self.link.stats.handler_errors += 1
+                self.log(f"bad command dropped: {exc}")
+
+    def _command(self, m) -> None:
+        if m.target_system not in (0, hil.PLANT_SYSID) or m.target_component not in (0, hil.PLANT_COMPID):
+            return
+        if m.command != mavlink.MAV_CMD_INJECT_FAILURE:
+            result = mavlink.MAV_RESULT_UNSUPPORTED
+        else:
+            result = self._inject(m.param1, m.param2, m.param3, m.param4)
+        ack = mavlink.MAVLink_command_ack_message(m.command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
+        self.link.send(ack)
+
+    def _inject(self, unit: float, ftype: float, instance: float, power: float) -> int:
+        if not (math.isfinite(unit) and int(unit) == mavlink.FAILURE_UNIT_SYSTEM_MOTOR):
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        if not (math.isfinite(instance) and float(instance).is_integer() and 0 <= instance <= 6):
+            return mavlink.MAV_RESULT_DENIED
+        motors = range(1, 7) if int(instance) == 0 else (int(instance),)
+        t = int(ftype) if math.isfinite(ftype) else -1
+        if t == mavlink.FAILURE_TYPE_OK:
+            for mot in motors:
+                self.plant.restore(mot)
+            self.log(f"failure cleared on motor(s) {list(motors)}")
+        elif t in (mavlink.FAILURE_TYPE_OFF, mavlink.FAILURE_TYPE_WRONG):
+            r = 0.0 if t == mavlink.FAILURE_TYPE_OFF else power
+            if not (math.isfinite(r) and 0.0 <= r <= 1.0):
+                return mavlink.MAV_RESULT_DENIED
+            for mot in motors:
+                self.plant.inject(MotorFailure(mot, float(r), at_s=self.plant.t_s))
+            self.log(f"motor(s) {list(motors)} failed to {100 * r:.0f}% of hover power")
+        else:
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        self.counters.injections += 1
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    # ---- one step -------------------------------------------------------------------------------
+    def publish(self) -> None:
+        """Sensors and ESC telemetry for the current step k."""
+        pl = self.plant
+        k = pl.k
+        s = pl.s
+        telem = pl.telemetry()
+        sd = plant_derivative(s, telem.u_applied_rad_s2, pl.p)
+        w, v = s[10:13], s[3:6]
+        R = _dcm(s[6:10])
+        sf_B = sd[3:6] + np.cross(w, v) - R[2, :] * self.af.gravity_m_s2
+        t_us = int(round(k * pl.config.dt_s * 1e6))
+        sensor, odom = hil.sensor_messages(t_us, s, sf_B)
+        msgs = [sensor, odom]
+        if k % HEARTBEAT_EVERY == 0:
+            msgs.append(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GENERIC, mavlink.MAV_AUTOPILOT_INVALID,
+                                                          0, 0, mavlink.MAV_STATE_ACTIVE, 3))
+        if self.link is not None:
+            try:
+                self.link.send(*msgs)
+            except hil.LinkClosedError as exc:
+                self._drop_link(str(exc))
+        n_now = s[13:19]
+        noise = pl.config.esc_speed_noise_rad_s
+        if noise > 0:
+            n_now = n_now + pl.rng.normal(0.0, noise, 6)
+        frames = []
+        for i in range(6):
+            frames.append(self.codec.encode(EscStatus(i + 1, float(n_now[i]), float(telem.power_W[i]),
+                                                      int(telem.flags[i]), k)))
+        if k % ELECTRICAL_EVERY == 0:
+            for i in range(6):
+                p_w = float(telem.power_W[i])
+                frames.append(self.codec.encode(EscElectrical(
+                    i + 1, BUS_VOLTAGE_V, p_w / BUS_VOLTAGE_V, 25.0 + 15.0 * max(p_w, 0.0) / self._ph, k)))
+        self.bus.send_batch(frames)
+
+    def collect(self, deadline: float | None) -> np.ndarray | None:
+        """The six commands of step k; None if the deadline passed or the link dropped first."""
+        k = self.plant.k
+        got: dict[int, float] = self._pending.pop(k, {})
+        while len(got) < 6:
+            if self.link is None:
+                return None
+            timeout = 0.02 if deadline is None else max(0.0, deadline - time.perf_counter())
+            frames = self.bus.recv_batch(timeout)
+            for f in frames:
+                d = self.codec.decode(f)
+                if not isinstance(d, EscCommand):
+                    if d is None:
+                        self.counters.frames_rejected += 1
+                    continue
+                ev = self.tracker.observe(d.esc, d.step)
+                self.counters.commands_received += 1
+                if ev.name == "DUPLICATE":
+                    self.counters.commands_duplicate += 1
+                elif ev.name == "OUT_OF_ORDER":
+                    self.counters.commands_out_of_order += 1
+                if d.step == k % (1 << 32):
+                    if d.esc in got:
+                        continue
+                    got[d.esc] = d.u_rad_s2 if d.armed else 0.0
+                elif (d.step - k) % (1 << 32) < (1 << 31):  # early: keep for its own step
+                    self._pending.setdefault(k + (d.step - k) % (1 << 32), {})[d.esc] = d.u_rad_s2
+                else:
+                    self.counters.commands_late += 1
+            self._handle_hil()
+            if deadline is not None and time.perf_counter() >= deadline and len(got) < 6:
+                self._pending[k] = got
+                return None
+        u = np.array([got[i] for i in range(1, 7)])
+        return u
+
+    def record(self, u: np.ndarray) -> None:
+        pl = self.plant
+        r = self._rec
+        r["t_s"].append(pl.t_s)
+        r["x"].append(pl.design_state())
+        r["u"].append(u.copy())
+        r["u_max"].append(pl.input_limit())
+
+    # ---- runs -----------------------------------------------------------------------------------
+    def run(self) -> int:
+        o = self.opts
+        n_steps = math.inf if math.isinf(o.duration_s) else int(round(o.duration_s / DT_S))
+        if not self.wait_for_autopilot(o.connect_timeout_s):
+            raise CliError(f"no autopilot connected within {o.connect_timeout_s:.0f} s")
+        wall0 = time.perf_counter()
+        sim0 = self.plant.t_s
+        while self.plant.k < n_steps:
+            if self.link is None and not self.wait_for_autopilot(o.connect_timeout_s):
+                self.log("autopilot did not come back; stopping")
+                break
+            tick = time.perf_counter()
+            if not o.lockstep:
+                ideal = wall0 + (self.plant.t_s - sim0) / o.speed_factor
+                self.counters.jitter_us.append(1e6 * (tick - ideal))
+            self.publish()
+            if o.lockstep:
+                u = self.collect(None)
+                if u is None:
+                    continue  # link lost; republish this step after the reconnect
+            else:
+                deadline = wall0 + (self.plant.t_s - sim0 + DT_S) / o.speed_factor
+                u = self.collect(deadline)
+                if u is None:
+                    self.counters.deadline_misses += 1
+                    u = self._u_last
+            self._u_last = u
+            self.record(u)
+            n_before = self.plant.s[13:19].copy()
+            u_applied = np.clip(u, 0.0, self.plant.input_limit())
+            self._rec["power_pct"].append(100.0 * self.af.rotor_spin_kg_m2 * u_applied * n_before / self._ph)
+            self.plant.step(u)
+            self.counters.steps += 1
+            if o.lockstep and math.isfinite(o.speed_factor):
+                target = wall0 + (self.plant.t_s - sim0) / o.speed_factor
+                while (now := time.perf_counter()) < target:
+                    time.sleep(min(target - now, 0.002))
+            elif not o.lockstep:
+                target = wall0 + (self.plant.t_s - sim0) / o.speed_factor
+                while (now := time.perf_counter()) < target:
+                    self.bus.recv_batch(0.0)
+                    time.sleep(min(target - now, 0.0002))
+        wall = time.perf_counter() - wall0
+        self.finish(wall)
+        return 0
+
+    def finish(self, wall_s: float) -> None:
+        c = self.counters
+        sim = self.plant.t_s
+        summary = {
+            "sim_s": sim, "wall_s": wall_s, "realtime_factor": sim / wall_s if wall_s > 0 else math.inf,
+            "lockstep": self.opts.lockstep, "steps": c.steps, "commands_received": c.commands_received,
+            "commands_late": c.commands_late, "commands_lost": self.tracker.totals().lost,
+            "commands_duplicate": c.commands_duplicate, "commands_out_of_order": c.commands_out_of_order,
+            "frames_rejected": c.frames_rejected + self.codec.stats.rejected, "deadline_misses": c.deadline_misses,
+            "hil_bad_data": c.hil_bad_data + (self.link.stats.bad_data if self.link else 0),
+            "autopilot_disconnects": c.autopilot_disconnects, "injections": c.injections,
+        }
+        if c.jitter_us:
+            j = np.abs(np.asarray(c.jitter_us))
+            summary["jitter_us"] = {"median": float(np.median(j)), "p99": float(np.percentile(j, 99)),
+                                    "max": float(j.max())}
+        self.log("done: " + json.dumps(summary))
+        if self.opts.metrics_json is not None:
+            m = self.metrics()
+            m["link"] = summary
+            self.opts.metrics_json.write_text(json.dumps(m, indent=1) + "\n")
+        if self.opts.record is not None:
+            r = self._rec
+            np.savez(self.opts.record, t_s=np.asarray(r["t_s"]), x=np.asarray(r["x"]), u=np.asarray(r["u"]),
+                     u_max=np.asarray(r["u_max"]), power_pct=np.asarray(r["power_pct"]))
+
+    def metrics(self) -> dict:
+        """The same metrics object as ``python -m sitl.run --json`` (controller-side fields are None)."""
+        from sitl.harness import RunResult, metrics
+
+        r = self._rec
+        K = len(r["t_s"])
+        nan = np.full((K, 4), np.nan)
+        res = RunResult(
+            case=self.case_name, controller="autopilot process", plant="nonlinear", dt_s=DT_S,
+            t_s=np.asarray(r["t_s"]), x=np.asarray(r["x"]), u=np.asarray(r["u"]), u_max_true=np.asarray(r["u_max"]),
+            u_max_ctrl=np.asarray(r["u_max"]), power_pct=np.asarray(r["power_pct"]), rho=np.full(K, np.nan),
+            ref=nan, solve_s=np.array([]), step_s=np.array([]), wall_s=0.0, qp_failures=-1, fallback_steps=-1,
+        )
+        m = metrics(res)
+        for k in ("qp_failures", "fallback_steps", "solve_ms"):
+            m[k] = None
+        return m
+
+    case_name: str = "custom"
+
+    def close(self) -> None:
+        if self.link is not None:
+            self.link.close()
+        self.server.close()
+        self.hub.close()
+
+
+def _dcm(q: np.ndarray) -> np.ndarray:
+    from evtol.frames import quat_to_dcm
+
+    return quat_to_dcm(q)
+
+
+def _speed_factor(text: str) -> float:
+    if text == "max":
+        return math.inf
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"speed factor must be a number > 0 or 'max', got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"speed factor must be > 0 or 'max', got {text}")
+    return v
+
+
+def _failure(text: str) -> MotorFailure:
+    try:
+        return MotorFailure.parse(text)
+    except FailureError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = Parser(prog="python -m sitl.plant", description="The plant process (see the module docstring).")
+    ap.add_argument("--case", default=None, help="load a paper scenario (failures, gust, duration)")
+    ap.add_argument("--fail", type=_failure, action="append", default=[],
+                    help="scheduled failure motor=M,power=R,at=T[,ramp=S] (repeatable)")
+    ap.add_argument("--pitch-rate-deg-s", type=float, default=None, help="initial pitch rate (gust)")
+    ap.add_argument("--roll-rate-deg-s", type=float, default=None, help="initial roll rate (gust)")
+    ap.add_argument("--altitude", type=float, default=0.0, help="initial hover altitude above home, m")
+    ap.add_argument("--duration", type=float, default=None, help="end the run after S simulated seconds")
+    ap.add_argument("--speed-factor", type=_speed_factor, default=1.0, help="sim time / wall time, or 'max'")
+    ap.add_argument("--no-lockstep", action="store_true", help="free-run at 1 kHz of wall clock")
+    ap.add_argument("--hil-port", type=int, default=hil.HIL_PORT)
+    ap.add_argument("--can-port", type=int, default=CAN_PORT)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the plant's noise generator")
+    ap.add_argument("--esc-speed-noise", type=float, default=0.0, help="ESC speed noise 1-sigma, rad/s")
+    ap.add_argument("--esc-power-noise", type=float, default=0.0, help="ESC power noise 1-sigma, W")
+    ap.add_argument("--airframe", default=None, help="plant airframe TOML (default: the paper's aircraft)")
+    ap.add_argument("--metrics-json", type=Path, default=None, help="write the run's metrics here at the end")
+    ap.add_argument("--record", type=Path, default=None, help="write the state/command series (.npz) at the end")
+    ap.add_argument("--connect-timeout", type=float, default=60.0, help="seconds to wait for the autopilot")
+    ap.add_argument("--quiet", action="store_true")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        af = load_airframe(args.airframe)
+        failures = list(args.fail)
+        pitch = args.pitch_rate_deg_s
+        roll = args.roll_rate_deg_s
+        duration = args.duration
+        case_name = "custom"
+        if args.case is not None:
+            sc = load_scenario(args.case)
+            case_name = sc.name
+            failures = list(sc.failures) + failures
+            pitch = sc.pitch_rate_deg_s if pitch is None else pitch
+            roll = sc.roll_rate_deg_s if roll is None else roll
+            duration = sc.duration_s if duration is None else duration
+        cfg = PlantConfig(
+            airframe=af, failures=tuple(failures), pitch_rate_rad_s=math.radians(pitch or 0.0),
+            roll_rate_rad_s=math.radians(roll or 0.0), altitude_m=args.altitude,
+            esc_speed_noise_rad_s=args.esc_speed_noise, esc_power_noise_W=args.esc_power_noise, seed=args.seed,
+        )
+    except (AirframeError, ScenarioError, ValueError, OSError) as exc:
+        raise CliError(str(exc)) from None
+    if duration is not None and not (math.isfinite(duration) and duration > 0):
+        raise CliError("--duration must be > 0")
+    opts = PlantOptions(
+        hil_port=args.hil_port, can_port=args.can_port, lockstep=not args.no_lockstep,
+        speed_factor=args.speed_factor if not (args.no_lockstep and math.isinf(args.speed_factor)) else 1.0,
+        duration_s=math.inf if duration is None else duration, connect_timeout_s=args.connect_timeout,
+        metrics_json=args.metrics_json, record=args.record, quiet=args.quiet,
+    )
+    try:
+        proc = PlantProcess(NonlinearPlant(cfg), opts)
+    except OSError as exc:
+        raise CliError(f"cannot open the links: {exc}") from None
+    proc.case_name = case_name
+    try:
+        return proc.run()
+    finally:
+        proc.close()
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))
