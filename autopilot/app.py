@@ -121,6 +121,9 @@ class Autopilot:
         self.electrical: dict[int, EscElectrical] = {}
         self.last_output: ControlOutput | None = None
         self.last_x: np.ndarray | None = None
+        self.last_power: np.ndarray | None = None
+        self.last_flags: np.ndarray | None = None
+        self.load_fraction = 0.0  # controller wall time per step / step period (an EMA)
         self._relay: dict[int, Callable[[int], None]] = {}
         self._lost_since: float | None = None
         self._sel: selectors.BaseSelector | None = None
@@ -232,6 +235,7 @@ class Autopilot:
         return k, odom, statuses
 
     def _control(self, k: int, odom, statuses: dict[int, EscStatus]) -> None:
+        t0 = time.perf_counter()
         n = np.array([statuses[i].rotor_speed_rad_s for i in range(1, 7)])
         power = np.array([statuses[i].power_W for i in range(1, 7)])
         flags = np.array([statuses[i].flags for i in range(1, 7)])
@@ -250,11 +254,14 @@ class Autopilot:
         u = np.where(np.isfinite(u), u, 0.0)
         self.last_output = out
         self.last_x = x
+        self.last_power = power
+        self.last_flags = flags
         frames = [self.codec.encode(EscCommand(i + 1, float(u[i]), k)) for i in range(6)]
         self.can.send_batch(frames)
         self._u_prev = u
         self.counters.steps += 1
         self.counters.last_step = k
+        self.load_fraction = 0.99 * self.load_fraction + 0.01 * (time.perf_counter() - t0) / (DT_US * 1e-6)
 
     def run(self, max_wall_s: float = math.inf) -> int:
         wall0 = time.monotonic()

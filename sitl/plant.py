@@ -68,6 +68,7 @@ class PlantCounters:
     hil_bad_data: int = 0
     autopilot_disconnects: int = 0
     injections: int = 0
+    injection_log: list = field(default_factory=list)  # (t_s, motor, power or None for restore)
     jitter_us: list = field(default_factory=list)
 
 
@@ -170,6 +171,7 @@ class PlantProcess:
         if t == mavlink.FAILURE_TYPE_OK:
             for mot in motors:
                 self.plant.restore(mot)
+                self.counters.injection_log.append({"t_s": self.plant.t_s, "motor": mot, "power": None})
             self.log(f"failure cleared on motor(s) {list(motors)}")
         elif t in (mavlink.FAILURE_TYPE_OFF, mavlink.FAILURE_TYPE_WRONG):
             r = 0.0 if t == mavlink.FAILURE_TYPE_OFF else power
@@ -177,6 +179,7 @@ class PlantProcess:
                 return mavlink.MAV_RESULT_DENIED
             for mot in motors:
                 self.plant.inject(MotorFailure(mot, float(r), at_s=self.plant.t_s))
+                self.counters.injection_log.append({"t_s": self.plant.t_s, "motor": mot, "power": float(r)})
             self.log(f"motor(s) {list(motors)} failed to {100 * r:.0f}% of hover power")
         else:
             return mavlink.MAV_RESULT_UNSUPPORTED
@@ -322,6 +325,7 @@ class PlantProcess:
             "frames_rejected": c.frames_rejected + self.codec.stats.rejected, "deadline_misses": c.deadline_misses,
             "hil_bad_data": c.hil_bad_data + (self.link.stats.bad_data if self.link else 0),
             "autopilot_disconnects": c.autopilot_disconnects, "injections": c.injections,
+            "injection_log": c.injection_log,
         }
         if c.jitter_us:
             j = np.abs(np.asarray(c.jitter_us))

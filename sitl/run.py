@@ -40,15 +40,27 @@ def run_case(
     preset: str = "paper",
     airframe_path: str | None = None,
     plant_airframe_path: str | None = None,
+    detector: bool = False,
 ) -> tuple[RunResult, dict]:
-    """Run a scenario; returns the recorded result and its metrics (with the preset named)."""
+    """Run a scenario; returns the recorded result and its metrics (with the preset named).
+
+    ``detector``: the failure status comes from the fault detector (ESC telemetry), as in the flight
+    stack, instead of the scenario (the paper's known-failure assumption).
+    """
     sc = load_scenario(case)
     af = load_airframe(airframe_path)
     plant_af = af if plant_airframe_path is None else load_airframe(plant_airframe_path)
     ctl = build_controller(af, controller, preset)
-    res = run_closed_loop(sc, ctl, plant_af, plant=plant, duration_s=duration_s, controller_name=controller)
+    source = None
+    if detector:
+        from autopilot.detector import FaultDetector
+
+        source = FaultDetector(af)
+    res = run_closed_loop(sc, ctl, plant_af, plant=plant, duration_s=duration_s, controller_name=controller,
+                          status_source=source)
     m = metrics(res)
     m["preset"] = preset
+    m["failure_status"] = "detector" if detector else "known"
     return res, m
 
 
@@ -86,6 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--preset", default="paper", help=f"controller tuning: {', '.join(preset_names())}")
     ap.add_argument("--airframe", default=None, help="the autopilot's airframe TOML (default: the paper's)")
     ap.add_argument("--plant-airframe", default=None, help="a different airframe for the plant (perturbed)")
+    ap.add_argument("--detector", action="store_true",
+                    help="failure status from the fault detector instead of the scenario (known failure)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--out", type=Path, default=None, help="write time series and PNG figures to this directory")
     return ap
@@ -101,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         raise CliError(f"--duration at most {MAX_DURATION_S:.0f} s")
     try:
         res, m = run_case(args.case, args.controller, args.plant, args.duration, args.preset,
-                          args.airframe, args.plant_airframe)
+                          args.airframe, args.plant_airframe, args.detector)
     except (ScenarioError, PresetError, AirframeError, OSError) as exc:
         raise CliError(str(exc)) from None
     if args.out is not None:
