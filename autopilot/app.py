@@ -86,6 +86,8 @@ class AutopilotOptions:
     can_port: int = CAN_PORT
     reconnect_timeout_s: float = math.inf  # give up after this long without the plant (scripted runs)
     quiet: bool = False
+    #: The ground-station endpoint is polled every this many control steps (and while waiting).
+    gcs_poll_every: int = 5
 
 
 class StatusSource:
@@ -127,6 +129,7 @@ class Autopilot:
         self._relay: dict[int, Callable[[int], None]] = {}
         self._lost_since: float | None = None
         self._sel: selectors.BaseSelector | None = None
+        self._last_poll_wall = 0.0
 
     def log(self, text: str) -> None:
         if not self.opts.quiet:
@@ -263,6 +266,10 @@ class Autopilot:
         self.counters.last_step = k
         self.load_fraction = 0.99 * self.load_fraction + 0.01 * (time.perf_counter() - t0) / (DT_US * 1e-6)
 
+    def _poll_gcs(self) -> None:
+        self._last_poll_wall = time.monotonic()
+        self.on_poll(self.now_s)
+
     def run(self, max_wall_s: float = math.inf) -> int:
         wall0 = time.monotonic()
         last_hb = -1.0
@@ -282,17 +289,19 @@ class Autopilot:
                 self._ingest()
                 ready = self._ready_step()
                 if ready is None:
+                    if self.on_poll is not None and time.monotonic() - self._last_poll_wall > 0.02:
+                        self._poll_gcs()
                     self._wait(0.05)
                     self._ingest()
                     ready = self._ready_step()
                 if ready is not None:
                     self._control(*ready)
+                    if self.on_poll is not None and self.counters.steps % self.opts.gcs_poll_every == 0:
+                        self._poll_gcs()
                     if self.now_s - last_hb >= 1.0:
                         self.hil.send(mavlink.MAVLink_heartbeat_message(
                             mavlink.MAV_TYPE_HEXAROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, mavlink.MAV_STATE_ACTIVE, 3))
                         last_hb = self.now_s
-                if self.on_poll is not None:
-                    self.on_poll(self.now_s)
             except (hil.LinkClosedError, can.CanError) as exc:
                 self._lose(str(exc))
         return 0

@@ -36,10 +36,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numba import njit  # noqa: E402
 
 from evtol.airframe import AirframeError, load_airframe
 from evtol.cli import CliError, Parser, run_cli
-from evtol.dynamics import plant_derivative
+from evtol.dynamics import P_G, plant_derivative  # noqa: E402
+from evtol.frames import quat_to_dcm  # noqa: E402
 from evtol.wire import hil
 from evtol.wire.can_tcp import DEFAULT_PORT as CAN_PORT
 from evtol.wire.can_tcp import TcpCanHub
@@ -193,10 +195,7 @@ class PlantProcess:
         k = pl.k
         s = pl.s
         telem = pl.telemetry()
-        sd = plant_derivative(s, telem.u_applied_rad_s2, pl.p)
-        w, v = s[10:13], s[3:6]
-        R = _dcm(s[6:10])
-        sf_B = sd[3:6] + np.cross(w, v) - R[2, :] * self.af.gravity_m_s2
+        sf_B = specific_force_B(s, telem.u_applied_rad_s2, pl.p)
         t_us = int(round(k * pl.config.dt_s * 1e6))
         sensor, odom = hil.sensor_messages(t_us, s, sf_B)
         msgs = [sensor, odom]
@@ -368,10 +367,19 @@ class PlantProcess:
         self.hub.close()
 
 
-def _dcm(q: np.ndarray) -> np.ndarray:
-    from evtol.frames import quat_to_dcm
-
-    return quat_to_dcm(q)
+@njit(cache=True)
+def specific_force_B(s: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """What an accelerometer at the CG measures, body frame, m/s^2: vdot + w x v - R^T g."""
+    sd = plant_derivative(s, u, p)
+    R = quat_to_dcm(s[6:10])
+    vx, vy, vz = s[3], s[4], s[5]
+    wx, wy, wz = s[10], s[11], s[12]
+    g = p[P_G]
+    out = np.empty(3)
+    out[0] = sd[3] + (wy * vz - wz * vy) - R[2, 0] * g
+    out[1] = sd[4] + (wz * vx - wx * vz) - R[2, 1] * g
+    out[2] = sd[5] + (wx * vy - wy * vx) - R[2, 2] * g
+    return out
 
 
 def _speed_factor(text: str) -> float:

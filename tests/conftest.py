@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import evtol  # noqa: F401  (first: sets single-threaded BLAS before numpy loads)
 from evtol.airframe import Airframe, load_airframe
 from evtol.dynamics import pack_params
 from evtol.lpv import LPVFamily, build_family
