@@ -6,18 +6,23 @@ Prints one JSON object: a list of runs with their scales and metrics.
 
 from __future__ import annotations
 
-import argparse
-import itertools
-import json
-import sys
-from dataclasses import replace
+import os
 
-from autopilot.controller import ControllerConfig, HoverController
-from autopilot.mpc import MpcConfig
-from evtol.airframe import load_airframe
-from evtol.lpv import build_all_families
-from sitl.harness import metrics, run_closed_loop
-from sitl.scenario import load_scenario
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # before numpy: evtol/__init__.py
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import itertools  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+from dataclasses import replace  # noqa: E402
+
+from autopilot.controller import ControllerConfig, HoverController  # noqa: E402
+from autopilot.mpc import MpcConfig  # noqa: E402
+from evtol.airframe import load_airframe  # noqa: E402
+from evtol.lpv import build_all_families  # noqa: E402
+from sitl.harness import metrics, run_closed_loop  # noqa: E402
+from sitl.scenario import load_scenario  # noqa: E402
 
 
 def main() -> int:

@@ -7,18 +7,23 @@ Compare ratios within one run: the machine is shared.
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
+import os
 
-import numpy as np
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # before numpy: evtol/__init__.py
+    os.environ.setdefault(_var, "1")
 
-from autopilot.config import controller_config, load_preset
-from autopilot.controller import HoverController
-from evtol.airframe import load_airframe
-from evtol.lpv import build_all_families
-from sitl.harness import metrics, run_closed_loop
-from sitl.scenario import load_scenario
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from autopilot.config import controller_config, load_preset  # noqa: E402
+from autopilot.controller import HoverController  # noqa: E402
+from evtol.airframe import load_airframe  # noqa: E402
+from evtol.lpv import build_all_families  # noqa: E402
+from sitl.harness import metrics, run_closed_loop  # noqa: E402
+from sitl.scenario import load_scenario  # noqa: E402
 
 
 def run(case: str, controller: str, preset: str, solver: str, rho_tol: float | None, duration: float,

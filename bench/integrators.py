@@ -17,17 +17,22 @@ per plant step, to see what Euler costs for comparable accuracy) and RK4 at 2 ms
 
 from __future__ import annotations
 
-import argparse
-import json
-import statistics
-import sys
-import time
+import os
 
-import numpy as np
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # before numpy: evtol/__init__.py
+    os.environ.setdefault(_var, "1")
 
-from evtol.airframe import load_airframe
-from evtol.dynamics import euler_step, hover_state, pack_params, rk4_step, simulate_hold
-from sitl.esc import MotorFailure, available_power_W
+import argparse  # noqa: E402
+import json  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from evtol.airframe import load_airframe  # noqa: E402
+from evtol.dynamics import euler_step, hover_state, pack_params, rk4_step, simulate_hold  # noqa: E402
+from sitl.esc import MotorFailure, available_power_W  # noqa: E402
 
 PLANT_DT_S = 1e-3
 REF_DT_S = 5e-5

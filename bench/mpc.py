@@ -14,20 +14,25 @@ python bench/mpc.py [--json] [--case case3] [--preset paper] [--samples 300]
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
-import time
+import os
 
-import numpy as np
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # before numpy: evtol/__init__.py
+    os.environ.setdefault(_var, "1")
 
-from autopilot.config import controller_config, load_preset
-from autopilot.controller import HoverController
-from autopilot.mpc import CondensedMpc
-from evtol.airframe import load_airframe
-from evtol.lpv import build_all_families
-from sitl.harness import run_closed_loop
-from sitl.scenario import load_scenario
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from autopilot.config import controller_config, load_preset  # noqa: E402
+from autopilot.controller import HoverController  # noqa: E402
+from autopilot.mpc import CondensedMpc  # noqa: E402
+from evtol.airframe import load_airframe  # noqa: E402
+from evtol.lpv import build_all_families  # noqa: E402
+from sitl.harness import run_closed_loop  # noqa: E402
+from sitl.scenario import load_scenario  # noqa: E402
 
 
 def _controller(af, fams, preset: str, solver: int, rho_tol: float | None) -> HoverController:
@@ -110,7 +115,8 @@ def compare_solvers(qps: list, cfg) -> list[dict]:
                 diffs.append(np.max(np.abs(x - xr)))
         label = {"piqp": "piqp sparse (qpsolvers)", "osqp": "osqp (qpsolvers, eps 1e-7)",
                  "daqp": "daqp (qpsolvers)", "proxqp": "proxqp (qpsolvers)"}[name]
-        rows.append({"solver": label, "median_ms": 1e3 * float(np.median(t)), "p99_ms": 1e3 * float(np.percentile(t, 99)),
+        rows.append({"solver": label, "median_ms": 1e3 * float(np.median(t)),
+                     "p99_ms": 1e3 * float(np.percentile(t, 99)),
                      "max_abs_diff": float(max(diffs, default=np.nan)), "failures": fails})
     return rows
 

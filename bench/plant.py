@@ -22,20 +22,25 @@ Both are warmed up (JIT compiled or loaded from the numba cache) before timing; 
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import platform
-import statistics
-import sys
-import time
 
-import numba
-import numpy as np
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # before numpy: evtol/__init__.py
+    os.environ.setdefault(_var, "1")
 
-from evtol.airframe import load_airframe
-from evtol.dynamics import hover_state, pack_params, rk4_step, simulate_hold
-from sitl.esc import MotorFailure, available_power_W
+import argparse  # noqa: E402
+import json  # noqa: E402
+import os  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+
+from evtol.airframe import load_airframe  # noqa: E402
+from evtol.dynamics import hover_state, pack_params, rk4_step, simulate_hold  # noqa: E402
+from sitl.esc import MotorFailure, available_power_W  # noqa: E402
 
 DT_S = 1e-3
 TARGET_REALTIME_FACTOR = 50.0  # issue 2: 20 s of flight in 0.4 s or less

@@ -6,17 +6,23 @@ __pycache__ cache) once per process, and the trims and families are built once f
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
+import os
 
-import numpy as np
-import pytest
+# Single-threaded BLAS before numpy loads (evtol/__init__.py explains why; it does the same for
+# every entry point, but pytest imports numpy before evtol here).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-import evtol  # noqa: F401  (first: sets single-threaded BLAS before numpy loads)
-from evtol.airframe import Airframe, load_airframe
-from evtol.dynamics import pack_params
-from evtol.lpv import LPVFamily, build_family
-from evtol.trim import Trim, trim
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from evtol.airframe import Airframe, load_airframe  # noqa: E402
+from evtol.dynamics import pack_params  # noqa: E402
+from evtol.lpv import LPVFamily, build_family  # noqa: E402
+from evtol.trim import Trim, trim  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
