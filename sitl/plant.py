@@ -55,6 +55,7 @@ DT_S = 1e-3
 ELECTRICAL_EVERY = 100
 BUS_VOLTAGE_V = 800.0
 HEARTBEAT_EVERY = 1000
+RESEND_AFTER_S = 0.5
 
 
 @dataclass
@@ -69,6 +70,7 @@ class PlantCounters:
     deadline_misses: int = 0
     hil_bad_data: int = 0
     autopilot_disconnects: int = 0
+    resends: int = 0
     injections: int = 0
     injection_log: list = field(default_factory=list)  # (t_s, motor, power or None for restore)
     jitter_us: list = field(default_factory=list)
@@ -223,12 +225,21 @@ class PlantProcess:
         self.bus.send_batch(frames)
 
     def collect(self, deadline: float | None) -> np.ndarray | None:
-        """The six commands of step k; None if the deadline passed or the link dropped first."""
+        """The six commands of step k; None if the deadline passed or the link dropped first.
+
+        In lockstep (no deadline) a step whose commands have not come within RESEND_AFTER_S of wall
+        time is published again (its sensor messages may have been lost to garbage on the link).
+        """
         k = self.plant.k
         got: dict[int, float] = self._pending.pop(k, {})
+        resend_at = time.perf_counter() + RESEND_AFTER_S
         while len(got) < 6:
             if self.link is None:
                 return None
+            if deadline is None and time.perf_counter() > resend_at:
+                self.counters.resends += 1
+                self.publish()
+                resend_at = time.perf_counter() + RESEND_AFTER_S
             timeout = 0.02 if deadline is None else max(0.0, deadline - time.perf_counter())
             frames = self.bus.recv_batch(timeout)
             for f in frames:
@@ -323,7 +334,7 @@ class PlantProcess:
             "commands_duplicate": c.commands_duplicate, "commands_out_of_order": c.commands_out_of_order,
             "frames_rejected": c.frames_rejected + self.codec.stats.rejected, "deadline_misses": c.deadline_misses,
             "hil_bad_data": c.hil_bad_data + (self.link.stats.bad_data if self.link else 0),
-            "autopilot_disconnects": c.autopilot_disconnects, "injections": c.injections,
+            "autopilot_disconnects": c.autopilot_disconnects, "resends": c.resends, "injections": c.injections,
             "injection_log": c.injection_log,
         }
         if c.jitter_us:
