@@ -19,17 +19,27 @@ import math
 import sys
 
 from autopilot.app import Autopilot, AutopilotOptions
+from autopilot.commander import Commander, CommanderConfig
 from autopilot.config import PresetError, controller_config, load_preset, preset_names
 from autopilot.controller import HoverController
-from autopilot.detector import DetectorConfig, FaultDetector, param_table
+from autopilot.detector import DetectorConfig, FaultDetector, check_params, param_table
 from autopilot.gcs import GcsConfig, GcsEndpoint, LinkConfig
-from autopilot.params import ParamDef, default_store
+from autopilot.params import DEFAULT_CHECKS, ParamDef, default_store
 from autopilot.vehicle import AutopilotVehicle
 from evtol.airframe import AirframeError, load_airframe
 from evtol.cli import CliError, Parser, run_cli
 from evtol.lpv import build_all_families
 from evtol.wire import hil
 from evtol.wire.can_tcp import DEFAULT_PORT as CAN_PORT
+from evtol.wire.hil import mavlink
+
+
+def commander_config(values: dict) -> CommanderConfig:
+    """The commander's tunables from the parameters (takeoff/landing speeds, eq. 15's vertical gain)."""
+    return CommanderConfig(
+        takeoff_speed_m_s=float(values["TKO_SPEED_M_S"]), land_speed_m_s=float(values["LND_SPEED_M_S"]),
+        land_disarm_s=float(values["LND_DISARM_S"]), default_takeoff_altitude_m=float(values["MIS_TAKEOFF_ALT"]),
+        vz_gain_1_s=abs(float(values["RC_A16"])), reference_tau_s=float(values["RC_TAU"]))
 
 
 def detector_param_defs() -> tuple[ParamDef, ...]:
@@ -67,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     except (AirframeError, PresetError, OSError) as exc:
         raise CliError(str(exc)) from None
     values["MPC_MODE"] = 0.0 if args.controller == "ampc" else 1.0
-    params = default_store(extra=detector_param_defs())
+    params = default_store(extra=detector_param_defs(), checks=(*DEFAULT_CHECKS, check_params))
     for name, v in values.items():
         res = params.set(name, v)
         if not res.ok:
@@ -85,7 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     detector = FaultDetector(af, DetectorConfig.from_params(params.as_dict()))
     opts = AutopilotOptions(hil_port=args.hil_port, can_port=args.can_port,
                             reconnect_timeout_s=args.reconnect_timeout, quiet=args.quiet)
-    app = Autopilot(controller, detector, opts)
+    commander = Commander(af, commander_config(params.as_dict()))
+    app = Autopilot(controller, detector, opts, commander=commander)
+    app.make_commander = lambda: Commander(af, commander_config(params.as_dict()))
     vehicle = AutopilotVehicle(app, params)
 
     def on_param(name: str, value: float) -> None:
@@ -98,7 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     params.subscribe(on_param)
     endpoint = None
     if not args.no_gcs:
-        cfg = GcsConfig(system_id=args.sysid, links=(
+        # The commander and the detector send their own STATUSTEXTs (phase changes, failures found).
+        cfg = GcsConfig(system_id=args.sysid, auto_statustext=False, links=(
             LinkConfig("gcs", "127.0.0.1", args.gcs_bind_port, "127.0.0.1", args.gcs_port),
             LinkConfig("api", "127.0.0.1", args.api_bind_port, "127.0.0.1", args.api_port)))
         try:
@@ -107,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
             raise CliError(f"ground-station endpoint: {exc}") from None
         vehicle.complete = endpoint.complete
         app.on_poll = endpoint.poll
+        app.on_event = lambda text: endpoint.statustext(mavlink.MAV_SEVERITY_INFO, text)
     try:
         return app.run()
     except KeyboardInterrupt:

@@ -25,12 +25,14 @@ import math
 import selectors
 import sys
 import time
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
 import numpy as np
 
+from autopilot.commander import Commander, CommanderOutput, flight_step
 from autopilot.controller import ControlOutput, HoverController
 from autopilot.scheduler import FailureStatus
 from evtol.frames import plant_to_design
@@ -76,6 +78,8 @@ class AutopilotCounters:
     status_duplicate: int = 0
     hil_bad_data: int = 0
     last_step: int = -1
+    restarts: int = 0
+    core_errors: int = 0
     events: list = field(default_factory=list)
 
 
@@ -90,6 +94,12 @@ class AutopilotOptions:
     gcs_poll_every: int = 5
 
 
+def _flying(x: np.ndarray, controller: HoverController) -> bool:
+    """The first state looks like steady flight (air start): rotors near hover speed, not on a gear."""
+    n_h = controller.airframe.hover_speed_rad_s
+    return bool(np.mean(x[12:18]) > 0.7 * n_h)
+
+
 class StatusSource:
     """Protocol of the fault detector: update(t_s, u_cmd_prev (6,), telemetry) -> FailureStatus."""
 
@@ -102,8 +112,14 @@ class Autopilot:
 
     def __init__(self, controller: HoverController, detector: StatusSource, opts: AutopilotOptions,
                  on_step: Callable[[float, np.ndarray, FailureStatus, ControlOutput], np.ndarray | None] | None = None,
-                 on_poll: Callable[[float], None] | None = None) -> None:
+                 on_poll: Callable[[float], None] | None = None, commander: Commander | None = None,
+                 on_event: Callable[[str], None] | None = None) -> None:
         self.controller = controller
+        self.commander = commander
+        #: Builds a fresh commander when the plant restarts its simulation (None: keep the same one).
+        self.make_commander: Callable[[], Commander] | None = None
+        self.on_event = on_event
+        self.last_commander: CommanderOutput | None = None
         self.detector = detector
         self.opts = opts
         self.on_step = on_step
@@ -130,6 +146,8 @@ class Autopilot:
         self._lost_since: float | None = None
         self._sel: selectors.BaseSelector | None = None
         self._last_poll_wall = 0.0
+        self._first_state_seen = False
+        self._n_detector_events = 0
 
     def log(self, text: str) -> None:
         if not self.opts.quiet:
@@ -237,8 +255,24 @@ class Autopilot:
             del self._status[j]
         return k, odom, statuses
 
+    def _restart(self) -> None:
+        """The plant's clock went back: a new simulation. Start the flight cores afresh."""
+        self.log("plant time went back: a new simulation; resetting commander, controller and detector")
+        self.counters.restarts += 1
+        if self.make_commander is not None:
+            self.commander = self.make_commander()
+        self.controller.reset()
+        if hasattr(self.detector, "reset"):
+            self.detector.reset()
+        self._n_detector_events = len(getattr(self.detector, "events", ()))
+        self._first_state_seen = False
+        self._u_prev = np.full(6, self.controller.airframe.hover_input_rad_s2)
+        self.counters.last_step = -1
+
     def _control(self, k: int, odom, statuses: dict[int, EscStatus]) -> None:
         t0 = time.perf_counter()
+        if k * DT_US * 1e-6 < self.now_s:
+            self._restart()
         n = np.array([statuses[i].rotor_speed_rad_s for i in range(1, 7)])
         power = np.array([statuses[i].power_W for i in range(1, 7)])
         flags = np.array([statuses[i].flags for i in range(1, 7)])
@@ -248,19 +282,41 @@ class Autopilot:
         report = EscReport(k, self._n_prev if self._n_prev is not None else n, power, np.full(6, np.nan), flags)
         self._n_prev = n
         self.status = self.detector.update(self.now_s, self._u_prev, report if k > 0 else None)
-        out = self.controller.update(x, self.status)
-        u = out.u
-        if self.on_step is not None:
+        events = getattr(self.detector, "events", None)
+        if events is not None and len(events) > self._n_detector_events:
+            for ev in events[self._n_detector_events :]:
+                self.log(ev.text)
+                if self.on_event is not None:
+                    self.on_event(ev.text)
+            self._n_detector_events = len(events)
+        if self.commander is None:
+            out = self.controller.update(x, self.status)
+            u = out.u
+        else:
+            if not self._first_state_seen:
+                self._first_state_seen = True
+                if not self.commander.armed and _flying(x, self.controller):
+                    res = self.commander.start_in_air(self.now_s, x)
+                    self.log(f"air start: {res.reason}")
+            fs = flight_step(self.commander, self.controller, self.now_s, x, self.status, self._u_prev)
+            self.last_commander = fs.commander
+            for ev in fs.commander.events:
+                self.log(ev)
+                if self.on_event is not None:
+                    self.on_event(ev)
+            out = fs.control if fs.control is not None else self.last_output
+            u = fs.u
+        if self.on_step is not None and out is not None:
             override = self.on_step(self.now_s, x, self.status, out)
             if override is not None:
                 u = override
         u = np.where(np.isfinite(u), u, 0.0)
-        self.last_output = out
+        if out is not None:
+            self.last_output = out
         self.last_x = x
         self.last_power = power
         self.last_flags = flags
-        frames = [self.codec.encode(EscCommand(i + 1, float(u[i]), k)) for i in range(6)]
-        self.can.send_batch(frames)
+        self._send(k, u)
         self._u_prev = u
         self.counters.steps += 1
         self.counters.last_step = k
@@ -269,6 +325,11 @@ class Autopilot:
     def _poll_gcs(self) -> None:
         self._last_poll_wall = time.monotonic()
         self.on_poll(self.now_s)
+
+    def _send(self, k: int, u: np.ndarray) -> None:
+        """The six ESC commands of step k (finite, never negative)."""
+        u = np.maximum(np.where(np.isfinite(u), u, 0.0), 0.0)
+        self.can.send_batch([self.codec.encode(EscCommand(i + 1, float(u[i]), k)) for i in range(6)])
 
     def run(self, max_wall_s: float = math.inf) -> int:
         wall0 = time.monotonic()
@@ -295,7 +356,16 @@ class Autopilot:
                     self._ingest()
                     ready = self._ready_step()
                 if ready is not None:
-                    self._control(*ready)
+                    try:
+                        self._control(*ready)
+                    except (hil.LinkClosedError, can.CanError):
+                        raise
+                    except Exception as exc:  # a bug in a core must not take the vehicle down
+                        self.counters.core_errors += 1
+                        self.log(f"flight-core error at step {ready[0]}: {exc!r}; holding the last command")
+                        if self.counters.core_errors == 1:
+                            traceback.print_exc(file=sys.stderr)
+                        self._send(ready[0], self._u_prev)
                     if self.on_poll is not None and self.counters.steps % self.opts.gcs_poll_every == 0:
                         self._poll_gcs()
                     if self.now_s - last_hb >= 1.0:

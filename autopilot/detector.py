@@ -35,22 +35,27 @@ A motor is *suspect* on a step when (d > FD_PWR_TOL or u_def > FD_SPD_TOL) and i
 is below FD_R_MAX x P_h (a motor delivering near or above hover power has not lost power in the
 sense of eq. 13, whatever the residuals say). FD_DEBOUNCE_MS consecutive suspect steps latch it,
 with r_hat = the mean of P / P_h over those steps (while saturated, a derated motor delivers exactly
-r P_h). Once latched the estimate is a set-membership update: on a step where the motor delivers
-clearly less than asked (d > FD_EST_TOL) its power is r P_h, and r_hat low-passes toward P / P_h
-(time constant FD_EST_TAU_MS). A motor left with r delivers at most r P_h whatever it is asked
-(eq. 14 caps u n at r P_h / I_p, in the torque-capped region too), so when it delivers what it was
-asked and its low-passed power exceeds r_hat + FD_EST_TOL for FD_DEBOUNCE_MS, it has more power than
-a motor at r_hat could have: it is cleared (``restored`` event, MAV_CMD_INJECT_FAILURE type OK). If
-it is still limited at a new level (a re-injection at another fraction), its next saturation
-re-detects it there, with a new ``lost`` event, within FD_DEBOUNCE_MS.
+r P_h). Once latched the estimate is a set-membership update. While the motor delivers clearly less
+than asked (d above FD_EST_TOL, on the step and low-passed with FD_EST_TAU_MS) its power is r P_h, and r_hat
+low-passes toward P / P_h (time constant FD_EST_TAU_MS): this follows a ramped failure down, or a
+re-injection at a higher fraction up. A motor left with r delivers at most r P_h whatever it is
+asked (eq. 14 caps u n at r P_h / I_p, in the torque-capped region too), so when it delivers what
+it was asked and its low-passed power exceeds r_hat + FD_EST_TOL for FD_DEBOUNCE_MS, it has more
+power than a motor at r_hat could have: it is cleared (``restored`` event, MAV_CMD_INJECT_FAILURE
+type OK). If it is in fact still limited at a higher level, its next saturation re-detects it
+there, with a new ``lost`` event, within FD_DEBOUNCE_MS.
 
 Observability of a restore: the controller never commands a motor above the limit it is told, so a
-motor published at exactly r_hat could never show that it has more. The published fraction is
-therefore r_hat + FD_PROBE (capped at 1): the controller may ask a little more than the motor is
-believed to have; a still-failed motor refuses it (which keeps the estimate measured), a restored
-one delivers it and is cleared. FD_PROBE = 0 publishes r_hat and gives up restore detection in
-closed loop. The published fraction moves only in steps of at least FD_PUB_HYST, so the MPC (which
-re-solves on every status change) is not disturbed by noise.
+motor published at exactly r_hat could never show that it has more. So the detector probes: every
+FD_PROBE_S after the first latch, for FD_PROBE_MS, it publishes r_hat + FD_PROBE (capped at 1). The
+controller may then ask a little more than the motor is believed to have; a still-failed motor
+refuses it (and the estimate stays measured), a restored one delivers it and is cleared, so a
+restore is found within about FD_PROBE_S. Pulses rather than a permanent margin keep the
+controller's model right between them (a permanent +0.02 moved case 3's small vx RMSE by 19%;
+pulses move every channel by under 1%). FD_PROBE = 0 never probes (no restore detection in closed
+loop); FD_PROBE_S = 0 probes continuously. Outside pulses the published fraction is r_hat, and it
+moves only in steps of at least FD_PUB_HYST, so the MPC (which re-solves on every status change)
+is not disturbed by noise.
 
 Several latched motors: ``FailureStatus`` holds one motor, so the one with the smallest r_hat (the
 larger loss) is published; the others stay latched, reported in ``estimates`` and ``events``.
@@ -92,7 +97,8 @@ class DetectorConfig:
     """
 
     enabled: bool = field(default=True, metadata=_p(
-        "FD_EN", "bool", 0, 1, "Fault detector on (1); 0 publishes healthy and never detects", "int"))
+        "FD_EN", "bool", 0, 1, "Fault detector on (1); 0 publishes healthy, forgets every latch and never detects",
+        "int"))
     power_tol: float = field(default=0.05, metadata=_p(
         "FD_PWR_TOL", "x P_h", 0.001, 1.0, "Power deficit (expected healthy shaft power minus reported) that "
         "makes a motor suspect"))
@@ -103,17 +109,21 @@ class DetectorConfig:
         "FD_SPD_WIN_MS", "ms", 2, 500, "Length of the speed-residual window", "int"))
     debounce_ms: int = field(default=5, metadata=_p(
         "FD_DEBOUNCE_MS", "ms", 1, 1000, "Consecutive suspect steps before a motor is declared failed "
-        "(also the persistence needed to raise an estimate)", "int"))
+        "(also the persistence needed to clear one)", "int"))
     max_fraction: float = field(default=0.95, metadata=_p(
         "FD_R_MAX", "x P_h", 0.05, 1.0, "A motor is suspect only while it reports less than this power"))
     estimate_tol: float = field(default=0.01, metadata=_p(
-        "FD_EST_TOL", "x P_h", 0.001, 0.5, "Latched motor: deficit above this = saturated (estimate tracks its "
-        "power); power above estimate + this = it has more (estimate rises)"))
+        "FD_EST_TOL", "x P_h", 0.001, 0.5, "Latched motor: deficit above this = saturated (the estimate tracks its "
+        "power); power above estimate + this while not saturated = it has more (cleared)"))
     estimate_tau_ms: float = field(default=10.0, metadata=_p(
         "FD_EST_TAU_MS", "ms", 1.0, 1000.0, "Time constant of the power-ratio low-pass used by the estimator"))
     probe: float = field(default=0.02, metadata=_p(
-        "FD_PROBE", "x P_h", 0.0, 0.2, "Published fraction = estimate + this, so that a restored motor can show "
-        "it (0: publish the estimate, no restore detection in closed loop)"))
+        "FD_PROBE", "x P_h", 0.0, 0.2, "During a probe pulse the published fraction is estimate + this, so that a "
+        "restored motor can show it (0: never probe, no restore detection in closed loop)"))
+    probe_period_s: float = field(default=1.0, metadata=_p(
+        "FD_PROBE_S", "s", 0.0, 600.0, "Period of the probe pulses after a detection (0: probe continuously)"))
+    probe_ms: float = field(default=30.0, metadata=_p(
+        "FD_PROBE_MS", "ms", 1.0, 10000.0, "Length of one probe pulse"))
     publish_step: float = field(default=0.01, metadata=_p(
         "FD_PUB_HYST", "x P_h", 0.0, 0.2, "The published fraction changes only when the estimate moved this much"))
     #: Step of the telemetry / control loop, s (the loop rate; not a parameter).
@@ -138,7 +148,10 @@ class DetectorConfig:
             if not m["min"] <= v <= m["max"]:
                 raise DetectorConfigError(
                     f"{m['param']} ({f.name}) = {v!r} outside [{m['min']}, {m['max']}] {m['unit']}: {m['doc']}")
-        for name in ("speed_window_ms", "debounce_ms", "estimate_tau_ms"):
+        if self.probe_period_s > 0 and self.probe_ms * 1e-3 >= self.probe_period_s:
+            raise DetectorConfigError(f"FD_PROBE_MS ({self.probe_ms} ms) must be shorter than FD_PROBE_S "
+                                      f"({self.probe_period_s} s), or set FD_PROBE_S = 0 to probe continuously")
+        for name in ("speed_window_ms", "debounce_ms", "estimate_tau_ms", "probe_ms"):
             if getattr(self, name) * 1e-3 < self.dt_s * (1 - 1e-9):
                 raise DetectorConfigError(f"{name} must be at least one step ({self.dt_s * 1e3:g} ms)")
 
@@ -175,6 +188,17 @@ class DetectorConfig:
                 else:
                     kw[f.name] = v
         return cls(**kw)
+
+
+def check_params(values: Mapping[str, float]) -> str | None:
+    """Cross-parameter rule for the parameter store (``autopilot.params.CrossCheck``): None when the FD_*
+    values make a valid DetectorConfig, else the one-line reason (e.g. FD_PROBE_MS >= FD_PROBE_S), so
+    that a PARAM_SET breaking a cross rule is refused instead of failing later in a subscriber."""
+    try:
+        DetectorConfig.from_params(values)
+    except DetectorConfigError as exc:
+        return str(exc)
+    return None
 
 
 def param_table() -> list[dict]:
@@ -241,7 +265,9 @@ class FaultDetector:
     """ESC-telemetry fault detector (see the module docstring). Implements ``StatusSource``."""
 
     def __init__(self, airframe: Airframe, config: DetectorConfig | None = None) -> None:
-        self.config = config or DetectorConfig()
+        self._config = config or DetectorConfig()
+        if not isinstance(self._config, DetectorConfig):
+            raise TypeError(f"config must be a DetectorConfig, got {type(self._config).__name__}")
         self.airframe = airframe
         self._Ip = airframe.rotor_spin_kg_m2
         self._K = airframe.resistant_coefficient_1_rad
@@ -251,6 +277,23 @@ class FaultDetector:
         self.events: list[DetectionEvent] = []
         self.counters = DetectorCounters()
         self.reset()
+
+    @property
+    def config(self) -> DetectorConfig:
+        return self._config
+
+    @config.setter
+    def config(self, config: DetectorConfig) -> None:
+        """Change the parameters in flight (FD_* set over MAVLink): latched motors and their estimates
+        are kept; a new speed-window length restarts the speed window; FD_EN = 0 publishes healthy at
+        the next update and forgets every latch."""
+        if not isinstance(config, DetectorConfig):
+            raise TypeError(f"config must be a DetectorConfig, got {type(config).__name__}")
+        resize = config.speed_window_steps != self._config.speed_window_steps
+        self._config = config
+        if resize:
+            self._ring = np.zeros((config.speed_window_steps, N_ROTORS))
+            self._restart_speed_window()
 
     # ---- state ---------------------------------------------------------------------------
     def reset(self) -> None:
@@ -267,11 +310,14 @@ class FaultDetector:
         self._prev_u_exp: np.ndarray | None = None
         self._last_step: int | None = None
         self._r_f = np.ones(N_ROTORS)
+        self._d_f = np.zeros(N_ROTORS)
         self._latched = np.zeros(N_ROTORS, dtype=bool)
         self._r_hat = np.ones(N_ROTORS)
         self._r_basis = np.ones(N_ROTORS)
         self._r_event = np.ones(N_ROTORS)
         self._raise = np.zeros(N_ROTORS, dtype=int)
+        self._probe_step0: int | None = None  # step of the latch that started the probe clock
+        self._probing = False
         self._status = HEALTHY
 
     @property
@@ -306,8 +352,11 @@ class FaultDetector:
         """
         self.counters.updates += 1
         c = self.config
-        if not c.enabled:
-            return self._publish(HEALTHY)
+        if not c.enabled:  # FD_EN = 0: healthy, and a later FD_EN = 1 starts from scratch
+            status = self._publish(HEALTHY)
+            if self._last_step is not None or np.any(self._latched):
+                self.reset()
+            return status
         if telemetry is None:
             self.counters.no_telemetry += 1
             return self._status
@@ -352,7 +401,9 @@ class FaultDetector:
         u_exp = self.healthy_input(u_cmd, n_pos)
         deficit = (self._Ip * u_exp * n_pos - P) / self._Ph
         r_meas = P / self._Ph
-        self._r_f += (dt / (c.estimate_tau_ms * 1e-3)) * (r_meas - self._r_f)
+        a = dt / (c.estimate_tau_ms * 1e-3)
+        self._r_f += a * (r_meas - self._r_f)
+        self._d_f += a * (deficit - self._d_f)
 
         # Speed residual of eq. (12) over the window (telescoping sum).
         W = self._ring.shape[0]
@@ -387,7 +438,7 @@ class FaultDetector:
         changed = False
         for i in range(N_ROTORS):
             if self._latched[i]:
-                changed |= self._track(i, t_s, step, deficit[i], r_meas[i], N)
+                changed |= self._track(i, t_s, step, float(deficit[i]), float(self._d_f[i]), r_meas[i], N)
                 continue
             if suspect[i]:
                 self._suspect[i] += 1
@@ -410,13 +461,43 @@ class FaultDetector:
                 self.events.append(DetectionEvent(t_s, step, i + 1, EVENT_LOST, r,
                                                   "power" if self._suspect_pwr[i] else "speed"))
                 changed = True
+        changed |= self._probe_clock(step)
         if changed:
             self._publish(self._choose())
 
-    def _track(self, i: int, t_s: float, step: int, deficit: float, r_meas: float, N: int) -> bool:
-        """Estimator of a latched motor; True when its published basis or latch changed."""
+    def _probe_clock(self, step: int) -> bool:
+        """Probe pulses: FD_PROBE_MS long every FD_PROBE_S from the first latch on; True when it toggled."""
         c = self.config
-        if deficit > c.estimate_tol:  # saturated below what was asked: its power is r P_h
+        if not np.any(self._latched):
+            self._probe_step0 = None
+            active = False
+        else:
+            if self._probe_step0 is None:
+                self._probe_step0 = step
+            if c.probe <= 0.0:
+                active = False
+            elif c.probe_period_s <= 0.0:
+                active = True
+            else:
+                period = max(1, int(round(c.probe_period_s / c.dt_s)))
+                pulse = max(1, int(round(c.probe_ms * 1e-3 / c.dt_s)))
+                since = step - self._probe_step0
+                active = since >= period and since % period < pulse
+        toggled = active != self._probing
+        self._probing = active
+        return toggled
+
+    def _track(self, i: int, t_s: float, step: int, deficit: float, deficit_f: float, r_meas: float,
+               N: int) -> bool:
+        """Estimator of a latched motor; True when its published basis or latch changed.
+
+        A step counts as saturated when both the step's power deficit and its low-passed value
+        ``deficit_f`` exceed FD_EST_TOL: the sample alone would pick steps with negative noise when the
+        motor is asked just what it has (and bias the estimate low); the filter alone lags behind a
+        restore (and would make the estimate follow the power up instead of clearing).
+        """
+        c = self.config
+        if deficit_f > c.estimate_tol and deficit > c.estimate_tol:  # delivers less than asked: power is r P_h
             self._r_hat[i] += (c.dt_s / (c.estimate_tau_ms * 1e-3)) * (r_meas - self._r_hat[i])
             self._r_hat[i] = min(max(self._r_hat[i], 0.0), 1.0)
             self._raise[i] = 0
@@ -451,7 +532,7 @@ class FaultDetector:
             return HEALTHY
         idx = np.flatnonzero(self._latched)
         i = int(idx[np.argmin(self._r_basis[idx])])
-        r_pub = min(1.0, max(0.0, float(self._r_basis[i]) + self.config.probe))
+        r_pub = min(1.0, max(0.0, float(self._r_basis[i]) + (self.config.probe if self._probing else 0.0)))
         return FailureStatus(i + 1, r_pub)
 
     def _publish(self, status: FailureStatus) -> FailureStatus:

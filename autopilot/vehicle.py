@@ -31,12 +31,16 @@ from evtol.wire.hil import mavlink
 class AutopilotVehicle:
     """VehicleAPI implementation. ``complete`` is GcsEndpoint.complete (set after the endpoint exists)."""
 
-    def __init__(self, app, params: ParamStore, commander=None) -> None:
+    def __init__(self, app, params: ParamStore) -> None:
         self.app = app
         self.params = params
-        self.commander = commander
         self.complete: Callable[[object, int, str], bool] | None = None
         self._tokens = itertools.count(1)
+
+    @property
+    def commander(self):
+        """The app's current commander (a new one after a plant restart), or None."""
+        return self.app.commander
 
     # ---- telemetry --------------------------------------------------------------------------------
     def telemetry(self) -> VehicleTelemetry:
@@ -44,9 +48,13 @@ class AutopilotVehicle:
         x = app.last_x
         t_us = int(round(app.now_s * 1e6))
         home = (self.params.get("HOME_LAT_DEG"), self.params.get("HOME_LON_DEG"), self.params.get("HOME_ALT_M"))
-        st = app.status
+        st = app.detector.estimate if hasattr(app.detector, "estimate") else app.status
         failure = DetectedFailure(st.motor, float(st.power_fraction)) if st.motor is not None else None
-        phase = self.commander.telemetry_fields() if self.commander is not None else None
+        co = getattr(app, "last_commander", None)
+        phase = None if co is None else (bool(co.armed), int(co.landed_state), co.flight_mode)
+        home_up = 0.0
+        if self.commander is not None and self.commander.home is not None:
+            home_up = float(self.commander.home.up_m)
         if x is None:
             return VehicleTelemetry.idle_on_ground(t_us, *home) if hasattr(VehicleTelemetry, "idle_on_ground") \
                 else None  # pragma: no cover
@@ -58,11 +66,15 @@ class AutopilotVehicle:
         powers = app.last_power if app.last_power is not None else np.zeros(6)
         limited = tuple(bool(f & 1) for f in (app.last_flags if app.last_flags is not None else np.zeros(6, int)))
         if phase is None:
-            armed, landed, mode = True, mavlink.MAV_LANDED_STATE_IN_AIR, FlightMode.HOVER_HOLD
+            armed, landed, mode = (self.commander is None), mavlink.MAV_LANDED_STATE_UNDEFINED, FlightMode.IDLE
+            if self.commander is None:
+                landed, mode = mavlink.MAV_LANDED_STATE_IN_AIR, FlightMode.HOVER_HOLD
         else:
             armed, landed, mode = phase
         status = mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY
-        if failure is not None:
+        if co is not None:
+            status = int(co.system_status)
+        elif failure is not None:
             severe = failure.remaining_power_fraction < 0.2
             status = mavlink.MAV_STATE_EMERGENCY if severe else mavlink.MAV_STATE_CRITICAL
         if app.link_state.value == "failsafe":
@@ -73,7 +85,7 @@ class AutopilotVehicle:
         temp = tuple(float(elec[i].temperature_C) if i in elec else math.nan for i in range(1, 7))
         return VehicleTelemetry(
             time_usec=t_us, armed=armed, landed_state=landed, system_status=status, flight_mode=mode,
-            position_ned_m=(float(s[0]), float(s[1]), float(s[2])),
+            position_ned_m=(float(s[0]), float(s[1]), float(s[2]) + home_up),
             velocity_ned_m_s=(float(v_N[0]), float(v_N[1]), float(v_N[2])),
             attitude_q=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
             roll_rad=float(x[6]), pitch_rad=float(x[7]), yaw_rad=float(x[8]),
@@ -89,7 +101,7 @@ class AutopilotVehicle:
     def arm(self, arm: bool, force: bool) -> CommandReply:
         if self.commander is None:
             return CommandOutcome(mavlink.MAV_RESULT_DENIED, "air start without a commander: always armed")
-        ok, why = (self.commander.arm(self.app.now_s) if arm else self.commander.disarm(self.app.now_s, force))
+        ok, why = (self.commander.arm(self.app.now_s, force) if arm else self.commander.disarm(self.app.now_s, force))
         return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED, why)
 
     def takeoff(self, altitude_m: float) -> CommandReply:

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 N_ROTORS = 6
+N_GEAR_POINTS = 4
 MOTOR_NAMES = ("front-right", "front-left", "mid-right", "mid-left", "rear-right", "rear-left")
 
 
@@ -63,7 +64,18 @@ class Airframe:
     rotor_inertia_in_body: int = _p("effects", "1", 0, 1, "rotor masses and inertias in the body inertia")
     gyroscopic_moments: int = _p("effects", "1", 0, 1, "rotor gyroscopic moments")
     torque_reaction: int = _p("effects", "1", 0, 1, "motor torque reaction on the body")
+    gear_contact_frd_m: tuple[tuple[float, float, float], ...] = _p(
+        "gear", "m", -100.0, 100.0, "landing-gear contact points from the CG, FRD (a flat plane below the CG)",
+        (N_GEAR_POINTS, 3),
+    )
+    gear_stiffness_N_m: float = _p("gear", "N/m", 1e2, 1e8, "normal spring stiffness of one contact point")
+    gear_damping_N_s_m: float = _p("gear", "N s/m", 0.0, 1e7, "normal damping of one contact point")
+    gear_friction_coefficient: float = _p("gear", "1", 0.0, 2.0, "ground friction coefficient mu (Coulomb)")
+    gear_slip_speed_m_s: float = _p(
+        "gear", "m/s", 1e-4, 1.0, "friction regularization: viscous below this sliding speed, Coulomb above"
+    )
     body_drag: int = _p("effects", "1", 0, 1, "quadratic body drag")
+    ground_contact: int = _p("effects", "1", 0, 1, "landing-gear ground contact (where the run has a ground)")
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -75,6 +87,11 @@ class Airframe:
         for name in _SWITCHES:
             if getattr(self, name) not in (0, 1):
                 raise AirframeError(f"{name}: a model switch must be 0 (off) or 1 (on), got {getattr(self, name)!r}")
+        z = self.gear_points_m[:, 2]
+        if np.any(z <= 0.0) or np.ptp(z) > 1e-9:
+            raise AirframeError(
+                f"gear_contact_frd_m: the contact points must lie in one plane below the CG (equal z > 0), got z = {z}"
+            )
 
     # ---- derived quantities -------------------------------------------------------------
     @property
@@ -86,6 +103,16 @@ class Airframe:
     def rotor_positions_m(self) -> np.ndarray:
         """Hub positions, shape (6, 3), FRD, m."""
         return np.array(self.position_frd_m, dtype=float)
+
+    @property
+    def gear_points_m(self) -> np.ndarray:
+        """Landing-gear contact points, shape (4, 3), FRD, m."""
+        return np.array(self.gear_contact_frd_m, dtype=float)
+
+    @property
+    def gear_height_m(self) -> float:
+        """Height of the CG above the gear's contact plane with the springs unloaded, m."""
+        return float(self.gear_points_m[0, 2])
 
     @property
     def spin(self) -> np.ndarray:
@@ -127,7 +154,7 @@ class Airframe:
         return dataclasses.replace(self, **changes)
 
 
-_SWITCHES = ("rotor_inertia_in_body", "gyroscopic_moments", "torque_reaction", "body_drag")
+_SWITCHES = ("rotor_inertia_in_body", "gyroscopic_moments", "torque_reaction", "body_drag", "ground_contact")
 
 
 def _check_value(f: dataclasses.Field, value: Any) -> None:

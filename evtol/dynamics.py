@@ -10,6 +10,11 @@ Equations (docs/model.md has them written out with sources):
 - Rigid body (FRD): m (vdot + w x v) = F, J wdot + w x (J w + h_r) = M; gravity m R_NB^T g e_z.
 - Quadratic body drag per body axis: -0.5 rho CdA_j v_j |v_j|.
 - Kinematics: pdot_N = R_NB v_B, qdot = 0.5 q (x) (0, w).
+- Ground contact (``effects.ground_contact``, only in a parameter vector packed with ``ground=True``):
+  ground plane z_N = 0; each of the four gear contact points r_c (FRD) below the ground,
+  d = z_N(r_c) > 0, gets a one-sided spring-damper normal force N = max(0, k d + c d'), upward
+  (-z_N), and a regularized Coulomb friction -mu N v_t / max(|v_t|, v_slip) against its in-plane
+  velocity v_t, both applied at r_c (so they make moments). Zero above the ground.
 
 The rotor spin equation is the paper's eq. (12) exactly: the small coupling of body yaw
 acceleration into the rotor's relative speed (I_p / J_zz ~ 4e-4) is neglected, as the paper does.
@@ -45,13 +50,25 @@ P_GYRO = 50
 P_REACTION = 51
 P_UCAP = 52
 P_PHOVER = 53
-N_PARAMS = 54
+P_GROUND = 54  # 1: ground plane z_N = 0 present and the contact model on
+P_GEAR = 55  # 12 entries: contact point j (FRD, m) at P_GEAR + 3 j
+P_GEAR_K = 67  # stiffness per contact point, N/m
+P_GEAR_C = 68  # damping per contact point, N s/m
+P_GEAR_MU = 69  # friction coefficient
+P_GEAR_VSLIP = 70  # friction regularization speed, m/s
+N_PARAMS = 71
+N_GEAR = 4
 
 
-def pack_params(af: Airframe, *, gravity: bool = True, drag: bool | None = None) -> np.ndarray:
+def pack_params(
+    af: Airframe, *, gravity: bool = True, drag: bool | None = None, ground: bool = False
+) -> np.ndarray:
     """Parameter vector (N_PARAMS,) for the compiled dynamics.
 
     ``gravity=False`` and ``drag=False`` exist for invariant tests (a torque-free tumbling body).
+    ``ground=True`` puts the ground plane z_N = 0 into the model (contact forces act only if the
+    airframe's ``ground_contact`` switch is 1). The default has no ground, so trim, linearization and
+    the LPV family (computed at altitude 0) are the free-flight model.
     """
     p = np.zeros(N_PARAMS)
     J = af.inertia_kg_m2
@@ -71,7 +88,73 @@ def pack_params(af: Airframe, *, gravity: bool = True, drag: bool | None = None)
     p[P_REACTION] = float(af.torque_reaction)
     p[P_UCAP] = af.torque_cap_input_rad_s2
     p[P_PHOVER] = af.hover_power_W
+    p[P_GROUND] = float(bool(ground) and bool(af.ground_contact))
+    p[P_GEAR : P_GEAR + 3 * N_GEAR] = af.gear_points_m.ravel()
+    p[P_GEAR_K] = af.gear_stiffness_N_m
+    p[P_GEAR_C] = af.gear_damping_N_s_m
+    p[P_GEAR_MU] = af.gear_friction_coefficient
+    p[P_GEAR_VSLIP] = af.gear_slip_speed_m_s
     return p
+
+
+@njit(cache=True)
+def _gear_contact(s, R, p, j):
+    """Contact point j: (penetration d m, normal force N, body force fx, fy, fz N) in that order.
+
+    d = z_N of the point (> 0 below the ground plane z_N = 0); N = max(0, k d + c d') when d > 0;
+    friction -mu N v_t / max(|v_t|, v_slip) in the ground plane; the force is returned in FRD.
+    Complex-step safe (branches on real parts only).
+    """
+    rx = p[P_GEAR + 3 * j]
+    ry = p[P_GEAR + 3 * j + 1]
+    rz = p[P_GEAR + 3 * j + 2]
+    d = s[2] + R[2, 0] * rx + R[2, 1] * ry + R[2, 2] * rz
+    zero = 0.0 * d
+    if d.real <= 0.0:
+        return d, zero, zero, zero, zero
+    vx, vy, vz = s[3], s[4], s[5]
+    wx, wy, wz = s[10], s[11], s[12]
+    # Velocity of the contact point: v_B + w x r, then into NED.
+    cx = vx + wy * rz - wz * ry
+    cy = vy + wz * rx - wx * rz
+    cz = vz + wx * ry - wy * rx
+    vnx = R[0, 0] * cx + R[0, 1] * cy + R[0, 2] * cz
+    vny = R[1, 0] * cx + R[1, 1] * cy + R[1, 2] * cz
+    vnz = R[2, 0] * cx + R[2, 1] * cy + R[2, 2] * cz
+    normal = p[P_GEAR_K] * d + p[P_GEAR_C] * vnz
+    if normal.real <= 0.0:
+        return d, zero, zero, zero, zero
+    vs = p[P_GEAR_VSLIP]
+    sp2 = vnx * vnx + vny * vny
+    if sp2.real > vs * vs:
+        f = p[P_GEAR_MU] * normal / np.sqrt(sp2)
+    else:
+        f = p[P_GEAR_MU] * normal / vs
+    fnx = -f * vnx
+    fny = -f * vny
+    fnz = -normal
+    # NED -> FRD: R^T F.
+    fbx = R[0, 0] * fnx + R[1, 0] * fny + R[2, 0] * fnz
+    fby = R[0, 1] * fnx + R[1, 1] * fny + R[2, 1] * fnz
+    fbz = R[0, 2] * fnx + R[1, 2] * fny + R[2, 2] * fnz
+    return d, normal, fbx, fby, fbz
+
+
+@njit(cache=True)
+def gear_loads(s: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Per contact point (4, 2): [penetration below the ground plane m (< 0 above), normal force N].
+
+    Normal forces are 0 when the parameter vector has no ground (``pack_params(ground=False)``).
+    """
+    out = np.zeros((N_GEAR, 2))
+    q = s[6:10]
+    R = quat_to_dcm(q / np.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2))
+    for j in range(N_GEAR):
+        d, normal, _, _, _ = _gear_contact(s, R, p, j)
+        out[j, 0] = d
+        if p[P_GROUND] > 0.5:
+            out[j, 1] = normal
+    return out
 
 
 @njit(cache=True)
@@ -126,6 +209,20 @@ def plant_derivative(s: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
     Fx = Fx + m * g * R[2, 0]
     Fy = Fy + m * g * R[2, 1]
     Fz = Fz + m * g * R[2, 2]
+
+    # Ground contact at the gear points (zero above the ground, absent unless packed with ground=True).
+    if p[P_GROUND] > 0.5:
+        for j in range(N_GEAR):
+            _, _, fbx, fby, fbz = _gear_contact(s, R, p, j)
+            rx = p[P_GEAR + 3 * j]
+            ry = p[P_GEAR + 3 * j + 1]
+            rz = p[P_GEAR + 3 * j + 2]
+            Fx = Fx + fbx
+            Fy = Fy + fby
+            Fz = Fz + fbz
+            Mx = Mx + ry * fbz - rz * fby
+            My = My + rz * fbx - rx * fbz
+            Mz = Mz + rx * fby - ry * fbx
 
     # Translational: vdot = F/m - w x v.
     sd[3] = Fx / m - (wy * vz - wz * vy)
@@ -245,6 +342,27 @@ def simulate_hold(
         s = rk4_step(s, u_cmd, p_avail_W, p, dt)
         out[k + 1] = s
     return out
+
+
+def static_gear_deflection_m(af: Airframe) -> float:
+    """Static deflection of each gear spring with the aircraft at rest, level, rotors stopped, m.
+
+    d_s = m g / (4 k): exact when the contact points' centroid is under the CG (as in the packaged
+    airframe), since then all four carry the same load.
+    """
+    return af.total_mass_kg * af.gravity_m_s2 / (N_GEAR * af.gear_stiffness_N_m)
+
+
+def ground_state(af: Airframe) -> np.ndarray:
+    """Plant state (19,) at rest on the gear: level, heading north, rotors stopped, springs at d_s.
+
+    The contact points sit d_s below the ground plane z_N = 0, so the CG is at
+    z_N = -(gear height below the CG - d_s), i.e. altitude gear_height - d_s above the ground.
+    """
+    s = np.zeros(N_PLANT_STATES)
+    s[2] = -(af.gear_height_m - static_gear_deflection_m(af))
+    s[6] = 1.0
+    return s
 
 
 def hover_state(af: Airframe, altitude_m: float = 0.0) -> np.ndarray:

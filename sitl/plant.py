@@ -343,7 +343,7 @@ class PlantProcess:
                                     "max": float(j.max())}
         self.log("done: " + json.dumps(summary))
         if self.opts.metrics_json is not None:
-            m = self.metrics()
+            m = self.metrics() if self._rec["t_s"] else {"case": self.case_name, "error": "no step was run"}
             m["link"] = summary
             self.opts.metrics_json.write_text(json.dumps(m, indent=1) + "\n")
         if self.opts.record is not None:
@@ -419,7 +419,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="scheduled failure motor=M,power=R,at=T[,ramp=S] (repeatable)")
     ap.add_argument("--pitch-rate-deg-s", type=float, default=None, help="initial pitch rate (gust)")
     ap.add_argument("--roll-rate-deg-s", type=float, default=None, help="initial roll rate (gust)")
-    ap.add_argument("--altitude", type=float, default=0.0, help="initial hover altitude above home, m")
+    ap.add_argument("--air-start", type=float, default=None, metavar="ALT",
+                    help="start in steady hover ALT m above the ground (with ground contact), as the paper does")
+    ap.add_argument("--altitude", type=float, default=0.0,
+                    help="with --case: initial hover altitude, m (the paper's runs: no ground, altitude 0)")
     ap.add_argument("--duration", type=float, default=None, help="end the run after S simulated seconds")
     ap.add_argument("--speed-factor", type=_speed_factor, default=1.0, help="sim time / wall time, or 'max'")
     ap.add_argument("--no-lockstep", action="store_true", help="free-run at 1 kHz of wall clock")
@@ -445,6 +448,13 @@ def main(argv: list[str] | None = None) -> int:
         roll = args.roll_rate_deg_s
         duration = args.duration
         case_name = "custom"
+        # Start: --case (the paper's air start, no ground), --air-start ALT (hover above the ground), or
+        # on the ground, disarmed, when neither is given.
+        on_ground = args.case is None and args.air_start is None
+        ground = not (args.case is not None and args.air_start is None)
+        altitude = args.air_start if args.air_start is not None else (0.0 if on_ground else args.altitude)
+        if on_ground and (pitch or roll):
+            raise CliError("--pitch-rate-deg-s/--roll-rate-deg-s need an air start (--air-start ALT or --case)")
         if args.case is not None:
             sc = load_scenario(args.case)
             case_name = sc.name
@@ -454,7 +464,7 @@ def main(argv: list[str] | None = None) -> int:
             duration = sc.duration_s if duration is None else duration
         cfg = PlantConfig(
             airframe=af, failures=tuple(failures), pitch_rate_rad_s=math.radians(pitch or 0.0),
-            roll_rate_rad_s=math.radians(roll or 0.0), altitude_m=args.altitude,
+            roll_rate_rad_s=math.radians(roll or 0.0), altitude_m=altitude, on_ground=on_ground, ground=ground,
             esc_speed_noise_rad_s=args.esc_speed_noise, esc_power_noise_W=args.esc_power_noise, seed=args.seed,
         )
     except (AirframeError, ScenarioError, ValueError, OSError) as exc:

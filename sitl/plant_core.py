@@ -8,6 +8,12 @@ State:                    s, the step index k, the failure schedule, the last ap
 Two plants share the interface: ``NonlinearPlant`` (the real physics, evtol.dynamics, RK4 at 1 ms)
 and ``LpvPlant`` (the LPV model of eq. (4) itself, for the paper's Fig. 5 "LPV model" curve).
 A non-finite command is never applied: it is counted and the previous command is held.
+
+Starts: in steady healthy hover at ``altitude_m`` (the paper's, the default) or, with
+``on_ground=True``, at rest on the landing gear (springs at their static deflection, level, rotors
+stopped, commands zero). The ground plane z_N = 0 is in the physics when ``ground`` is True (the
+default for a ground start; an air start has no ground unless asked, because the paper's hover runs
+at altitude 0, where the gear would be underground).
 """
 
 from __future__ import annotations
@@ -18,7 +24,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from evtol.airframe import N_ROTORS, Airframe
-from evtol.dynamics import P_UCAP, esc_apply, hover_state, input_limit, pack_params, rk4_step
+from evtol.dynamics import (
+    P_UCAP,
+    esc_apply,
+    gear_loads,
+    ground_state,
+    hover_state,
+    input_limit,
+    pack_params,
+    rk4_step,
+)
 from evtol.frames import design_to_plant, plant_to_design
 from evtol.lpv import LPVFamily, build_family, rho_from_speed
 from sitl.esc import MotorFailure, available_power_W
@@ -32,6 +47,9 @@ class PlantConfig:
     """Initial condition and failure schedule of a run.
 
     ``pitch_rate_rad_s`` / ``roll_rate_rad_s``: the gust of the paper's cases (body rates at t = 0).
+    ``on_ground``: start at rest on the gear (rotors stopped) instead of in hover at ``altitude_m``.
+    ``ground``: put the ground plane z_N = 0 (altitude 0) into the physics; None = ``on_ground``.
+    An air start with ``ground=True`` must have the gear above the ground (altitude_m > gear height).
     """
 
     airframe: Airframe
@@ -45,6 +63,8 @@ class PlantConfig:
     esc_power_noise_W: float = 0.0
     #: Seed of the plant's random generator (noise); same seed, same run, bit for bit.
     seed: int = 0
+    on_ground: bool = False
+    ground: bool | None = None
 
     def __post_init__(self) -> None:
         if self.esc_speed_noise_rad_s < 0 or self.esc_power_noise_W < 0:
@@ -55,6 +75,26 @@ class PlantConfig:
                 raise ValueError(f"PlantConfig.{name} must be finite")
         if not 0 < self.dt_s <= 0.01:
             raise ValueError(f"PlantConfig.dt_s must be in (0, 0.01] s, got {self.dt_s}")
+        if not isinstance(self.on_ground, bool) or not (self.ground is None or isinstance(self.ground, bool)):
+            raise ValueError("PlantConfig.on_ground must be a bool and PlantConfig.ground a bool or None")
+        if self.on_ground:
+            if self.ground is False:
+                raise ValueError("PlantConfig: a ground start (on_ground=True) needs ground=True or None")
+            if self.altitude_m != 0.0 or self.pitch_rate_rad_s != 0.0 or self.roll_rate_rad_s != 0.0:
+                raise ValueError(
+                    "PlantConfig: a ground start sits on its gear; altitude_m and the initial body rates are for the "
+                    "air start"
+                )
+        elif self.ground and self.altitude_m <= self.airframe.gear_height_m:
+            raise ValueError(
+                f"PlantConfig: an air start at altitude_m = {self.altitude_m:g} m with ground=True puts the gear "
+                f"({self.airframe.gear_height_m:g} m below the CG) under the ground plane; start higher"
+            )
+
+    @property
+    def has_ground(self) -> bool:
+        """True if the ground plane z_N = 0 is in the physics."""
+        return self.on_ground if self.ground is None else self.ground
 
 
 @dataclass(frozen=True)
@@ -66,6 +106,23 @@ class EscTelemetry:
     power_W: np.ndarray
     u_applied_rad_s2: np.ndarray
     flags: np.ndarray
+
+
+@dataclass(frozen=True)
+class GearLoads:
+    """Landing-gear state. Arrays (4,), contact points in airframe order (FR, FL, RR, RL).
+
+    ``penetration_m``: depth of each point below the ground plane (negative above it);
+    ``normal_force_N``: the ground's normal force on it (0 without a ground or out of contact).
+    """
+
+    penetration_m: np.ndarray
+    normal_force_N: np.ndarray
+
+    @property
+    def weight_on_wheels(self) -> bool:
+        """True while any contact point carries load."""
+        return bool(np.any(self.normal_force_N > 0.0))
 
 
 @dataclass
@@ -91,14 +148,17 @@ class NonlinearPlant:
     def __init__(self, config: PlantConfig) -> None:
         self.config = config
         self.af = config.airframe
-        self.p = pack_params(self.af)
-        self.s = hover_state(self.af, config.altitude_m)
-        self.s[10] = config.roll_rate_rad_s
-        self.s[11] = config.pitch_rate_rad_s
+        self.p = pack_params(self.af, ground=config.has_ground)
         self._c = _Common(config, list(config.failures))
         self.rng = np.random.default_rng(config.seed)
-        self._c.u_cmd[:] = self.af.hover_input_rad_s2
-        self._c.u_applied[:] = self.af.hover_input_rad_s2
+        if config.on_ground:
+            self.s = ground_state(self.af)  # commands stay zero: rotors stopped
+        else:
+            self.s = hover_state(self.af, config.altitude_m)
+            self.s[10] = config.roll_rate_rad_s
+            self.s[11] = config.pitch_rate_rad_s
+            self._c.u_cmd[:] = self.af.hover_input_rad_s2
+            self._c.u_applied[:] = self.af.hover_input_rad_s2
         self._n_at_apply = self.s[13:19].copy()
 
     # ---- interface shared with LpvPlant ------------------------------------------------------
@@ -127,6 +187,11 @@ class NonlinearPlant:
     def input_limit(self) -> np.ndarray:
         """The true u_max (6,) at this instant (eq. 14 with the real remaining power)."""
         return input_limit(self.s[13:19], self.available_power_W(), self.p)
+
+    def gear_loads(self) -> GearLoads:
+        """Penetration and normal force of the four gear contact points now (see ``GearLoads``)."""
+        g = gear_loads(self.s, self.p)
+        return GearLoads(g[:, 0].copy(), g[:, 1].copy())
 
     def inject(self, failure: MotorFailure) -> None:
         """Add a failure (its at_s is absolute simulated time)."""
@@ -190,6 +255,8 @@ class LpvPlant(NonlinearPlant):
     """
 
     def __init__(self, config: PlantConfig, family: LPVFamily | None = None) -> None:
+        if config.has_ground:
+            raise ValueError("the LPV plant is a hover model without ground contact; use the nonlinear plant")
         super().__init__(config)
         motors = {f.motor for f in config.failures}
         if len(motors) > 1:

@@ -36,7 +36,8 @@ def test_plant_counts_garbage_from_the_autopilot_side_and_keeps_stepping(tmp_pat
     mpath = tmp_path / "m.json"
     u_hover = load_airframe().hover_input_rad_s2
     with stack() as st:
-        plant = st.plant("--duration", "0.3", "--speed-factor", "max", "--metrics-json", str(mpath),
+        plant = st.plant("--air-start", "20", "--duration", "0.3", "--speed-factor", "max",
+                         "--metrics-json", str(mpath),
                          log=tmp_path / "plant.log")
         link = bus = None
         deadline = time.monotonic() + 60

@@ -84,7 +84,7 @@ def test_failure_injected_over_mavlink_is_gated_relayed_detected_and_recovered(t
     inject = [mav.FAILURE_UNIT_SYSTEM_MOTOR, mav.FAILURE_TYPE_WRONG, 1, 0.33, 0, 0, 0]
     with stack() as st:
         # case 3's gust, but no scheduled failure: the only failure is the one injected over MAVLink.
-        plant = st.plant("--pitch-rate-deg-s", "-2.9", "--duration", "12", "--speed-factor", "1",
+        plant = st.plant("--air-start", "50", "--pitch-rate-deg-s", "-2.9", "--duration", "12", "--speed-factor", "1",
                          "--metrics-json", str(metrics_path), log=tmp_path / "plant.log")
         st.autopilot("--reconnect-timeout", "2", log=tmp_path / "ap.log", gcs=True)
         conn = _gcs(st.gcs_port)
@@ -97,7 +97,7 @@ def test_failure_injected_over_mavlink_is_gated_relayed_detected_and_recovered(t
         assert _command(conn, mav.MAV_CMD_INJECT_FAILURE, inject)[-1] == mav.MAV_RESULT_ACCEPTED
         texts = []
         deadline = time.monotonic() + 20
-        while time.monotonic() < deadline and not any("motor 1" in t for t in texts):
+        while time.monotonic() < deadline and not any("motor 1 lost power" in t for t in texts):
             m = conn.recv_match(type="STATUSTEXT", blocking=True, timeout=0.5)
             if m is not None:
                 texts.append(m.text)
@@ -142,7 +142,8 @@ def test_losing_the_plant_puts_the_autopilot_in_failsafe_and_it_reconnects(tmp_p
         assert wait(first, 120) == 0
         time.sleep(1.0)
         assert ap.poll() is None, "the autopilot must survive the plant going away"
-        second = st.plant("--case", "case1", "--duration", "0.3", "--speed-factor", "max", "--metrics-json", str(m2))
+        second = st.plant("--case", "case1", "--duration", "0.3", "--speed-factor", "max", "--metrics-json", str(m2),
+                          log=tmp_path / "plant2.log")
         assert wait(second, 120) == 0
         assert ap.poll() is None
     text = ap_log.read_text()

@@ -1,0 +1,752 @@
+"""Flight phases: a pure state machine from the ground to hover and back (no I/O, no clock).
+
+Inputs (every control step, in this order):
+    now_s          simulated time, s (non-decreasing; commands carry it too)
+    x (18,)        the measured Table 3 state, or None / non-finite when no fresh measurement came
+    status         FailureStatus (fault detector, or scenario-given): reported, never changes the phase
+    u_prev (6,)    the command actually sent on the previous step, rad/s^2 (held by the link failsafe)
+Commands (MAVLink handlers call these; each returns CommandResult(accepted, reason) at once):
+    arm, disarm, takeoff, land, hold, set_mode, start_in_air
+Outputs (``update``): CommanderOutput
+    u (6,) rad/s^2 to send as is, or None = "run the hover controller": then ``hold`` is the point
+    to give ``HoverController.set_hold`` and ``reset_controller`` says to call ``reset()`` first;
+    phase, FlightMode, MAV landed state, armed, MAV system state, and the events of this step
+    (one-line texts for STATUSTEXT).
+State: phase, home, the vertical setpoint profile (position, speed, target), the rotor-speed
+    reference of the ground phases, timers, the last good command, counters.
+
+Phases (docs/flight_phases.md has the transition table):
+
+    DISARMED --arm--> ARMED_IDLE --takeoff--> SPOOLUP --rotors at hover speed--> TAKEOFF
+    TAKEOFF --profile at the target--> HOVER_HOLD --land--> LAND --touchdown--> ARMED_IDLE
+    ARMED_IDLE --LND_DISARM_S after touchdown / preflight timeout / disarm--> DISARMED
+    TAKEOFF, HOVER_HOLD, LAND --no state measurement for link_timeout_s--> FAILSAFE --back--> LAND
+
+- On the ground (ARMED_IDLE, SPOOLUP) the MPC cannot be used as designed (the gear holds the
+  vehicle, its model is the hover): the commander itself commands the rotors through a rotor-speed
+  loop u_i = K n_ref^2 + k_n (n_ref - n_i) (eq. 12 feedforward plus a proportional term) with n_ref
+  ramped at ``spool_rate_rad_s2``: to idle after arming, to the hover speed for takeoff. When every
+  rotor is within ``handover_speed_fraction`` of the hover speed (thrust ~94% of the weight, the
+  gear nearly unloaded), or the vehicle already climbs faster than ``liftoff_speed_m_s`` (a plant
+  lighter than the autopilot believes), the MPC takes over.
+- In the air (TAKEOFF, HOVER_HOLD, LAND) the adaptive MPC flies; the commander moves its hold
+  point vertically along a speed- and acceleration-limited profile. Eq. (15) turns the altitude
+  error into the vertical-speed reference dx3_ref = a16 dx12; the hold point is placed
+  v_profile / |a16| ahead of the profile position, so the reference equals the profile speed plus
+  |a16| times the tracking error (a velocity feedforward through the only interface the controller
+  has). Horizontal position is not fed back by eq. (15) (only speeds and angles), so "hold" holds
+  speed zero, altitude and heading.
+- Touchdown: in LAND, with the full descent speed commanded, the measured vertical speed stays
+  below ``land_detect_speed_m_s`` (the ground stops the commanded descent) for ``land_detect_s``
+  with the CG within ``land_detect_height_m`` of home (when home is known), or for
+  ``land_detect_anywhere_s`` wherever it is if the rotors' thrust is below
+  ``land_detect_thrust_fraction`` of the weight (the MPC pushes down, the ground holds). Then the
+  rotors ramp down to idle and the vehicle disarms ``land_disarm_s`` later (LND_DISARM_S; 0 keeps
+  it armed).
+
+Time is passed in; nothing here reads a clock. Randomness: none.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import numbers
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from autopilot.controller import ControlOutput, HoverController
+from autopilot.scheduler import HEALTHY, FailureStatus
+from autopilot.vehicle_api import FlightMode
+from evtol.airframe import N_ROTORS, Airframe
+from evtol.frames import N_DESIGN_STATES, X_DX, X_DY, X_DZ, X_VZ, X_YAW
+
+__all__ = [
+    "Phase",
+    "LandedState",
+    "CommanderConfig",
+    "CommandResult",
+    "HoldPoint",
+    "CommanderOutput",
+    "CommanderCounters",
+    "Commander",
+    "FlightStep",
+    "flight_step",
+    "profile_step",
+]
+
+
+class Phase(enum.Enum):
+    """Commander phases. ``flight_mode`` / ``landed_state`` give what ground stations see."""
+
+    DISARMED = "disarmed"  # motors off, u = 0
+    ARMED_IDLE = "armed_idle"  # on the ground, rotors ramped to idle speed
+    SPOOLUP = "spoolup"  # on the ground, rotors ramped to hover speed before the MPC takes over
+    TAKEOFF = "takeoff"  # MPC; hold point climbing to the takeoff altitude
+    HOVER_HOLD = "hover_hold"  # MPC; hold point fixed
+    LAND = "land"  # MPC; hold point descending until touchdown
+    FAILSAFE = "failsafe"  # no state measurement in flight: last good command held
+
+    @property
+    def flight_mode(self) -> FlightMode:
+        """The FlightMode reported in HEARTBEAT. FAILSAFE reports LAND: its action once the state returns."""
+        return _FLIGHT_MODE[self]
+
+    @property
+    def on_ground(self) -> bool:
+        """True in the phases that assume the vehicle sits on its gear."""
+        return self in (Phase.DISARMED, Phase.ARMED_IDLE, Phase.SPOOLUP)
+
+
+_FLIGHT_MODE = {
+    Phase.DISARMED: FlightMode.IDLE,
+    Phase.ARMED_IDLE: FlightMode.IDLE,
+    Phase.SPOOLUP: FlightMode.TAKEOFF,
+    Phase.TAKEOFF: FlightMode.TAKEOFF,
+    Phase.HOVER_HOLD: FlightMode.HOVER_HOLD,
+    Phase.LAND: FlightMode.LAND,
+    Phase.FAILSAFE: FlightMode.LAND,
+}
+
+
+class LandedState(enum.IntEnum):
+    """MAV_LANDED_STATE values (EXTENDED_SYS_STATE.landed_state)."""
+
+    UNDEFINED = mavlink.MAV_LANDED_STATE_UNDEFINED
+    ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
+    IN_AIR = mavlink.MAV_LANDED_STATE_IN_AIR
+    TAKEOFF = mavlink.MAV_LANDED_STATE_TAKEOFF
+    LANDING = mavlink.MAV_LANDED_STATE_LANDING
+
+
+_LANDED = {
+    Phase.ARMED_IDLE: LandedState.ON_GROUND,
+    Phase.SPOOLUP: LandedState.TAKEOFF,
+    Phase.TAKEOFF: LandedState.TAKEOFF,
+    Phase.HOVER_HOLD: LandedState.IN_AIR,
+    Phase.LAND: LandedState.LANDING,
+    Phase.FAILSAFE: LandedState.IN_AIR,
+}
+
+
+def _positive(name: str, v: float, allow_zero: bool = False) -> None:
+    ok = math.isfinite(v) and (v >= 0 if allow_zero else v > 0)
+    if not ok:
+        raise ValueError(f"CommanderConfig.{name} must be {'>= 0' if allow_zero else '> 0'} and finite, got {v!r}")
+
+
+@dataclass(frozen=True)
+class CommanderConfig:
+    """Tunables of the flight phases. Names carry units; the MAVLink parameter each mirrors is given.
+
+    Defaults are chosen for the 2268 kg aircraft (docs/flight_phases.md says why).
+    """
+
+    takeoff_speed_m_s: float = 1.0  # TKO_SPEED_M_S
+    land_speed_m_s: float = 0.5  # LND_SPEED_M_S
+    land_disarm_s: float = 2.0  # LND_DISARM_S: disarm this long after touchdown (0 = stay armed)
+    default_takeoff_altitude_m: float = 10.0  # MIS_TAKEOFF_ALT (set_mode(TAKEOFF) uses it)
+    max_takeoff_altitude_m: float = 300.0
+    #: Acceleration limit of the vertical profile, m/s^2 (0.05 g: gentle for passengers).
+    vertical_accel_m_s2: float = 0.5
+    #: |a16| of eq. (15) (RC_A16), 1/s: the hold point leads the profile by (v + tau a) / |a16|. 0 = no lead.
+    vz_gain_1_s: float = 0.3
+    #: Time constant of eq. (15)'s reference filter (RC_TAU), s: the tau a term undoes its lag.
+    reference_tau_s: float = 0.2
+    #: Idle rotor speed / hover speed after arming (30%: 9% of hover thrust, the gear stays loaded).
+    idle_speed_fraction: float = 0.3
+    #: Ramp rate of the ground phases' rotor-speed reference, rad/s^2 (idle to hover in 1.8 s).
+    spool_rate_rad_s2: float = 40.0
+    #: Rotor-speed loop gain k_n, 1/s (with eq. 12's -2 K n: time constant 0.15 s at hover speed).
+    speed_loop_gain_1_s: float = 5.0
+    #: The MPC takes over when every rotor is at least this fraction of the hover speed ...
+    handover_speed_fraction: float = 0.97
+    #: ... or as soon as the vehicle climbs faster than this (a lighter plant lifts off earlier).
+    liftoff_speed_m_s: float = 0.15
+    #: Takeoff is aborted (back to idle) if the rotors do not reach the hand-over speed in this time.
+    spoolup_timeout_s: float = 8.0
+    #: Armed on the ground without taking off this long -> disarm (PX4 COM_DISARM_PRFLT). 0 = never.
+    preflight_disarm_s: float = 10.0
+    #: Touchdown: |vertical speed| below this ...
+    land_detect_speed_m_s: float = 0.15
+    #: ... for this long, with the full descent speed commanded ...
+    land_detect_s: float = 0.5
+    #: ... and the CG within this height of home's (when home is known) ...
+    land_detect_height_m: float = 1.0
+    #: ... or, wherever it is (ground higher than home), for this long with the rotors' thrust
+    #: (k_T sum n^2, from the measured speeds) below ``land_detect_thrust_fraction`` of the weight:
+    #: pushing down and not moving means the ground holds it.
+    land_detect_anywhere_s: float = 2.0
+    land_detect_thrust_fraction: float = 0.8
+    #: No valid state measurement this long -> FAILSAFE in flight, disarm on the ground.
+    link_timeout_s: float = 0.2
+    #: A failsafe ends (-> LAND) after valid measurements for this long.
+    link_recover_s: float = 0.05
+    #: Arming checks: vehicle at rest and level.
+    arm_max_speed_m_s: float = 0.3
+    arm_max_rate_rad_s: float = 0.1
+    arm_max_tilt_rad: float = 0.35
+    #: Largest time step the profile integrates in one update (a pause does not jump the setpoint).
+    max_dt_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in (
+            "takeoff_speed_m_s", "land_speed_m_s", "default_takeoff_altitude_m", "max_takeoff_altitude_m",
+            "vertical_accel_m_s2", "spool_rate_rad_s2", "speed_loop_gain_1_s", "spoolup_timeout_s",
+            "liftoff_speed_m_s", "land_detect_speed_m_s", "land_detect_s", "land_detect_height_m",
+            "land_detect_anywhere_s", "link_timeout_s", "link_recover_s",
+            "arm_max_speed_m_s", "arm_max_rate_rad_s", "arm_max_tilt_rad", "max_dt_s",
+        ):
+            _positive(name, getattr(self, name))
+        for name in ("land_disarm_s", "vz_gain_1_s", "reference_tau_s", "preflight_disarm_s"):
+            _positive(name, getattr(self, name), allow_zero=True)
+        if not 0.0 < self.idle_speed_fraction < 1.0:
+            raise ValueError(f"CommanderConfig.idle_speed_fraction must be in (0, 1), got {self.idle_speed_fraction!r}")
+        if not 0.0 < self.land_detect_thrust_fraction < 1.0:
+            raise ValueError(f"CommanderConfig.land_detect_thrust_fraction must be in (0, 1), got "
+                             f"{self.land_detect_thrust_fraction!r}")
+        if not 0.5 <= self.handover_speed_fraction <= 1.0:
+            raise ValueError(
+                f"CommanderConfig.handover_speed_fraction must be in [0.5, 1], got {self.handover_speed_fraction!r}"
+            )
+        if self.default_takeoff_altitude_m > self.max_takeoff_altitude_m:
+            raise ValueError("CommanderConfig.default_takeoff_altitude_m must not exceed max_takeoff_altitude_m")
+
+
+class CommandResult(NamedTuple):
+    """Answer to a command: ``accepted`` and a one-line ``reason`` (why refused, or what happened)."""
+
+    accepted: bool
+    reason: str
+
+
+class HoldPoint(NamedTuple):
+    """The controller's hold point, in ``HoverController.set_hold`` argument order (Table 3 x10, x11, x12, x9)."""
+
+    east_m: float
+    north_m: float
+    up_m: float
+    yaw_rad: float
+
+
+@dataclass(frozen=True)
+class CommanderOutput:
+    """One step's decision. ``u`` (6,) rad/s^2 to send, or None: run the controller at ``hold``.
+
+    ``profile_up_m`` / ``profile_vz_m_s``: the vertical setpoint profile (NaN when not flying);
+    ``target_up_m``: where it is going (NaN while descending to touchdown or not flying).
+    ``events``: texts for STATUSTEXT (phase changes, failures reported, refusals are not here).
+    """
+
+    u: np.ndarray | None
+    hold: HoldPoint | None
+    reset_controller: bool
+    phase: Phase
+    flight_mode: FlightMode
+    landed_state: LandedState
+    armed: bool
+    system_status: int
+    failure: FailureStatus
+    profile_up_m: float
+    profile_vz_m_s: float
+    target_up_m: float
+    events: tuple[str, ...] = ()
+
+
+@dataclass
+class CommanderCounters:
+    updates: int = 0
+    bad_measurements: int = 0
+    refused_commands: int = 0
+    link_losses: int = 0
+    touchdowns: int = 0
+
+
+def profile_step(
+    pos_m: float, vel_m_s: float, target_m: float | None, v_up_m_s: float, v_down_m_s: float, a_m_s2: float,
+    dt_s: float,
+) -> tuple[float, float]:
+    """One step of the vertical setpoint profile: (position m, speed m/s up) after dt_s.
+
+    Toward ``target_m`` at no more than ``v_up_m_s`` up / ``v_down_m_s`` down and ``a_m_s2``,
+    braking so as to stop at the target (speed <= ~sqrt(2 a |error|)); ``target_m`` None descends at
+    ``v_down_m_s`` forever. Within 1 mm of the target at a speed <= a dt_s it snaps onto it.
+    """
+    if target_m is not None and abs(target_m - pos_m) < 1e-3 and abs(vel_m_s) <= a_m_s2 * dt_s:
+        return target_m, 0.0
+    if target_m is None:
+        v_des = -v_down_m_s
+    else:
+        e = target_m - pos_m
+        # Fastest speed that can still stop on the target in steps of a dt (v^2 / 2a + v dt / 2 = |e|).
+        h = 0.5 * a_m_s2 * dt_s
+        v_stop = math.sqrt(h * h + 2.0 * a_m_s2 * abs(e)) - h
+        v_des = math.copysign(min(v_up_m_s if e > 0 else v_down_m_s, v_stop), e)
+    dv = min(max(v_des - vel_m_s, -a_m_s2 * dt_s), a_m_s2 * dt_s)
+    vel = vel_m_s + dv
+    return pos_m + vel * dt_s, vel
+
+
+class Commander:
+    """The flight-phase state machine. See the module docstring for inputs, outputs and phases.
+
+    ``airframe`` is the autopilot's own copy (hover speed, K of eq. 12, torque cap).
+    """
+
+    def __init__(self, airframe: Airframe, config: CommanderConfig | None = None) -> None:
+        self.config = config or CommanderConfig()
+        self.af = airframe
+        self._n_h = airframe.hover_speed_rad_s
+        self._K = airframe.resistant_coefficient_1_rad
+        self._u_cap = airframe.torque_cap_input_rad_s2
+        self.counters = CommanderCounters()
+        self.phase = Phase.DISARMED
+        self._now: float | None = None
+        self._last_update: float | None = None
+        self._x: np.ndarray | None = None  # last valid measurement
+        self._x_time: float = -math.inf
+        self._valid_since: float | None = None
+        self._prev_valid = False
+        self._last_good_u = np.zeros(N_ROTORS)
+        self._last_u: np.ndarray | None = None
+        self._status: FailureStatus = HEALTHY
+        self.home: HoldPoint | None = None
+        self._hold = HoldPoint(0.0, 0.0, 0.0, 0.0)
+        self._pos = math.nan
+        self._vel = 0.0
+        self._acc = 0.0
+        self._target: float | None = None
+        self._takeoff_target = math.nan
+        self._n_ref = np.zeros(N_ROTORS)
+        self._n_goal = 0.0
+        self._phase_since = 0.0
+        self._disarm_at: float | None = None
+        self._land_since: float | None = None
+        self._reset_pending = False
+        self._events: list[str] = []
+
+    # ---- read-only views ------------------------------------------------------------------------
+    @property
+    def armed(self) -> bool:
+        return self.phase is not Phase.DISARMED
+
+    @property
+    def status(self) -> FailureStatus:
+        return self._status
+
+    def landed_state(self) -> LandedState:
+        """MAV landed state: from the phase; when disarmed, IN_AIR if the vehicle is moving (> 1 m/s)."""
+        if self.phase is Phase.DISARMED:
+            if self._x is not None and float(np.linalg.norm(self._x[0:3])) > 1.0:
+                return LandedState.IN_AIR
+            return LandedState.ON_GROUND
+        return _LANDED[self.phase]
+
+    def system_status(self) -> int:
+        """MAV_STATE: STANDBY disarmed, ACTIVE armed, CRITICAL with a reported motor failure,
+        EMERGENCY in FAILSAFE or after a complete motor loss (r = 0)."""
+        if self.phase is Phase.FAILSAFE or (self._status.failed and self._status.power_fraction == 0.0):
+            return mavlink.MAV_STATE_EMERGENCY
+        if self._status.failed:
+            return mavlink.MAV_STATE_CRITICAL
+        return mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
+
+    # ---- commands -------------------------------------------------------------------------------
+    def arm(self, now_s: float, force: bool = False) -> CommandResult:
+        """Arm on the ground: rotors ramp to idle. ``force`` (MAVLink 21196) skips the checks."""
+        self._time(now_s)
+        if self.armed:
+            return CommandResult(True, "already armed")
+        if not force:
+            why = self._arm_check(now_s)
+            if why:
+                return self._refuse(f"arming refused: {why}")
+        x = self._x
+        self.home = None if x is None else HoldPoint(float(x[X_DX]), float(x[X_DY]), float(x[X_DZ]), float(x[X_YAW]))
+        self._n_ref = np.zeros(N_ROTORS) if x is None else np.maximum(x[12:18], 0.0).copy()
+        self._enter(Phase.ARMED_IDLE, now_s, "armed")
+        self._n_goal = self.config.idle_speed_fraction * self._n_h
+        p = self.config.preflight_disarm_s
+        self._disarm_at = now_s + p if p > 0 else None
+        return CommandResult(True, "armed" + (" (forced)" if force else ""))
+
+    def disarm(self, now_s: float, force: bool = False) -> CommandResult:
+        """Disarm: motors off (u = 0). In flight only with ``force`` (the vehicle then falls)."""
+        self._time(now_s)
+        if not self.armed:
+            return CommandResult(True, "already disarmed")
+        if not self.phase.on_ground and not force:
+            return self._refuse(f"disarm refused: in flight ({self.phase.value}); land first or force")
+        self._disarm(now_s, "disarmed" + (" (forced)" if force else ""))
+        return CommandResult(True, "disarmed")
+
+    def takeoff(self, altitude_m: float, now_s: float) -> CommandResult:
+        """Take off from ARMED_IDLE and climb to ``altitude_m`` above home, then hover hold.
+
+        During SPOOLUP / TAKEOFF a new altitude retargets the climb.
+        """
+        self._time(now_s)
+        c = self.config
+        number = isinstance(altitude_m, numbers.Real) and not isinstance(altitude_m, bool)
+        if not (number and math.isfinite(altitude_m) and 0.0 < altitude_m <= c.max_takeoff_altitude_m):
+            return self._refuse(f"takeoff refused: altitude must be in (0, {c.max_takeoff_altitude_m:g}] m above home, "
+                                f"got {altitude_m!r}")
+        if self.phase is Phase.DISARMED:
+            return self._refuse("takeoff refused: disarmed, arm first")
+        if self.phase in (Phase.HOVER_HOLD, Phase.LAND, Phase.FAILSAFE):
+            return self._refuse(f"takeoff refused: already in the air ({self.phase.value})")
+        home_up = self.home.up_m if self.home is not None else 0.0
+        self._takeoff_target = home_up + float(altitude_m)
+        if self.phase in (Phase.SPOOLUP, Phase.TAKEOFF):
+            if self.phase is Phase.TAKEOFF:
+                self._target = self._takeoff_target
+            return CommandResult(True, f"takeoff retargeted to {altitude_m:g} m")
+        # ARMED_IDLE
+        if self._stale(now_s):
+            return self._refuse("takeoff refused: no state measurement")
+        if self._status.failed:
+            return self._refuse(f"takeoff refused: motor {self._status.motor} failure reported")
+        self._enter(Phase.SPOOLUP, now_s, f"takeoff to {altitude_m:g} m: spooling up")
+        self._n_goal = self._n_h
+        self._disarm_at = None
+        return CommandResult(True, f"taking off to {altitude_m:g} m")
+
+    def land(self, now_s: float) -> CommandResult:
+        """Land in place: the hold point descends at LND_SPEED until touchdown, then disarm.
+
+        During SPOOLUP it aborts the takeoff (rotors back to idle, auto-disarm as after a landing).
+        """
+        self._time(now_s)
+        if self.phase in (Phase.DISARMED, Phase.ARMED_IDLE):
+            return self._refuse("land refused: on the ground")
+        if self.phase is Phase.LAND:
+            return CommandResult(True, "already landing")
+        if self.phase is Phase.FAILSAFE:
+            return CommandResult(True, "failsafe: landing as soon as the state measurement returns")
+        if self.phase is Phase.SPOOLUP:
+            self._to_ground_idle(now_s, "takeoff aborted")
+            return CommandResult(True, "takeoff aborted")
+        self._start_land(now_s, "landing")
+        return CommandResult(True, "landing")
+
+    def hold(self, now_s: float) -> CommandResult:
+        """Stop climbing / descending and hover hold where the profile can stop."""
+        self._time(now_s)
+        if self.phase is Phase.HOVER_HOLD:
+            return CommandResult(True, "already holding")
+        if self.phase.on_ground:
+            return self._refuse("hold refused: on the ground, take off first")
+        if self.phase is Phase.FAILSAFE:
+            return self._refuse("hold refused: no state measurement (failsafe)")
+        # TAKEOFF or LAND: brake to a stop.
+        a = self.config.vertical_accel_m_s2
+        self._target = self._pos + self._vel * abs(self._vel) / (2.0 * a)
+        self._enter(Phase.HOVER_HOLD, now_s, f"hover hold at {self._height(self._target)}")
+        return CommandResult(True, "holding")
+
+    def set_mode(self, mode: FlightMode, now_s: float) -> CommandResult:
+        """DO_SET_MODE: TAKEOFF (to the default altitude), HOVER_HOLD, LAND; IDLE only on the ground."""
+        if mode is FlightMode.TAKEOFF:
+            return self.takeoff(self.config.default_takeoff_altitude_m, now_s)
+        if mode is FlightMode.HOVER_HOLD:
+            return self.hold(now_s)
+        if mode is FlightMode.LAND:
+            return self.land(now_s)
+        if mode is FlightMode.IDLE:
+            self._time(now_s)
+            if self.phase in (Phase.DISARMED, Phase.ARMED_IDLE):
+                return CommandResult(True, "idle")
+            if self.phase is Phase.SPOOLUP:
+                self._to_ground_idle(now_s, "takeoff aborted")
+                return CommandResult(True, "takeoff aborted")
+            return self._refuse("mode refused: IDLE is a ground mode, land first")
+        return self._refuse(f"mode refused: {mode!r} not supported")
+
+    def start_in_air(self, now_s: float, x: np.ndarray, home_up_m: float | None = None) -> CommandResult:
+        """Air start (the paper's): armed, HOVER_HOLD at the measured position and heading.
+
+        ``home_up_m``: the CG altitude when landed, if known (touchdown detection then also checks
+        the height; otherwise it relies on the stopped descent alone).
+        """
+        self._time(now_s)
+        if self.armed:
+            return self._refuse("air start refused: already armed")
+        x = self._check_x(x)
+        if x is None:
+            return self._refuse("air start refused: no valid state measurement")
+        self._accept_x(now_s, x)
+        if home_up_m is not None:
+            if not math.isfinite(home_up_m):
+                raise ValueError(f"home_up_m must be finite, got {home_up_m!r}")
+            self.home = HoldPoint(float(x[X_DX]), float(x[X_DY]), float(home_up_m), float(x[X_YAW]))
+        self._capture_hold(x)
+        self._pos, self._vel, self._acc = float(x[X_DZ]), 0.0, 0.0
+        self._target = self._pos
+        self._disarm_at = None
+        self._last_good_u = np.full(N_ROTORS, self.af.hover_input_rad_s2)
+        self._enter(Phase.HOVER_HOLD, now_s, "air start: hover hold")
+        self._reset_pending = True
+        return CommandResult(True, "hover hold")
+
+    # ---- the step -------------------------------------------------------------------------------
+    def update(
+        self, now_s: float, x: np.ndarray | None, status: FailureStatus = HEALTHY, u_prev: np.ndarray | None = None
+    ) -> CommanderOutput:
+        """One step; see the module docstring. Raises ValueError on a wrong shape or time going back."""
+        dt = self._step_dt(now_s)
+        self.counters.updates += 1
+        c = self.config
+        if not isinstance(status, FailureStatus):
+            raise ValueError(f"status must be a FailureStatus, got {status!r}")
+        if u_prev is not None:
+            u_prev = np.asarray(u_prev, dtype=float)
+            if u_prev.shape != (N_ROTORS,):
+                raise ValueError(f"u_prev must have shape ({N_ROTORS},), got {u_prev.shape}")
+        if self._prev_valid:
+            if u_prev is not None and np.all(np.isfinite(u_prev)):
+                self._last_good_u = u_prev.copy()
+            elif self._last_u is not None:
+                self._last_good_u = self._last_u.copy()
+        xv = self._check_x(x)
+        valid = xv is not None
+        if valid:
+            self._accept_x(now_s, xv)
+        else:
+            self.counters.bad_measurements += 1
+            self._valid_since = None
+        self._prev_valid = valid
+        if status != self._status:
+            if status.failed:
+                self._events.append(f"motor {status.motor} failure reported: {100 * status.power_fraction:.0f}% left")
+            else:
+                self._events.append("motor failure cleared")
+            self._status = status
+
+        # Timers and link supervision.
+        if self.phase in (Phase.ARMED_IDLE, Phase.SPOOLUP) and self._stale(now_s):
+            self._disarm(now_s, "state measurement lost on the ground: disarmed")
+        elif self.phase in (Phase.TAKEOFF, Phase.HOVER_HOLD, Phase.LAND) and self._stale(now_s):
+            self.counters.link_losses += 1
+            self._enter(Phase.FAILSAFE, now_s, "failsafe: state measurement lost, holding the last command")
+        elif self.phase is Phase.FAILSAFE and valid and now_s - self._valid_since >= c.link_recover_s:
+            self._start_land(now_s, "failsafe: state measurement back, landing")
+        if self.phase is Phase.ARMED_IDLE and self._disarm_at is not None and now_s >= self._disarm_at:
+            self._disarm(now_s, "auto-disarmed")
+
+        u: np.ndarray | None = None
+        if self.phase is Phase.DISARMED:
+            u = np.zeros(N_ROTORS)
+        elif self.phase in (Phase.ARMED_IDLE, Phase.SPOOLUP):
+            u = self._ground_step(now_s, dt, valid)
+        elif self.phase is Phase.FAILSAFE or not valid:
+            u = self._last_good_u.copy()  # no measurement: the controller cannot run
+        else:
+            self._air_step(now_s, dt, xv)
+            if self.phase is Phase.ARMED_IDLE:  # touched down this step
+                u = self._ground_step(now_s, 0.0, valid)
+        self._last_u = None if u is None else u.copy()
+        reset = self._reset_pending and u is None
+        if reset:
+            self._reset_pending = False
+        flying = self.phase in (Phase.TAKEOFF, Phase.HOVER_HOLD, Phase.LAND, Phase.FAILSAFE)
+        hold = None
+        if u is None:
+            lead = (self._vel + c.reference_tau_s * self._acc) / c.vz_gain_1_s if c.vz_gain_1_s > 0 else 0.0
+            hold = HoldPoint(self._hold.east_m, self._hold.north_m, self._pos + lead, self._hold.yaw_rad)
+        events = tuple(self._events)
+        self._events.clear()
+        return CommanderOutput(
+            u=u,
+            hold=hold,
+            reset_controller=reset,
+            phase=self.phase,
+            flight_mode=self.phase.flight_mode,
+            landed_state=self.landed_state(),
+            armed=self.armed,
+            system_status=self.system_status(),
+            failure=self._status,
+            profile_up_m=self._pos if flying else math.nan,
+            profile_vz_m_s=self._vel if flying else math.nan,
+            target_up_m=(self._target if (flying and self._target is not None) else math.nan),
+            events=events,
+        )
+
+    # ---- internals ------------------------------------------------------------------------------
+    def _time(self, now_s: float) -> None:
+        """Check that time is finite and does not go back (commands and updates share one clock)."""
+        if isinstance(now_s, bool) or not (isinstance(now_s, numbers.Real) and math.isfinite(now_s)):
+            raise ValueError(f"now_s must be a finite number of seconds, got {now_s!r}")
+        if self._now is not None and now_s < self._now:
+            raise ValueError(f"time went backwards: {now_s} s after {self._now} s")
+        self._now = float(now_s)
+
+    def _step_dt(self, now_s: float) -> float:
+        """Time since the previous update (not since a command), capped at max_dt_s."""
+        self._time(now_s)
+        dt = 0.0 if self._last_update is None else min(now_s - self._last_update, self.config.max_dt_s)
+        self._last_update = float(now_s)
+        return dt
+
+    def _check_x(self, x: np.ndarray | None) -> np.ndarray | None:
+        if x is None:
+            return None
+        xa = np.asarray(x, dtype=float)
+        if xa.shape != (N_DESIGN_STATES,):
+            raise ValueError(f"x must have shape ({N_DESIGN_STATES},), got {xa.shape}")
+        return xa if np.all(np.isfinite(xa)) else None
+
+    def _accept_x(self, now_s: float, x: np.ndarray) -> None:
+        self._x = x.copy()
+        self._x_time = now_s
+        if self._valid_since is None:
+            self._valid_since = now_s
+
+    def _stale(self, now_s: float) -> bool:
+        return self._x is None or now_s - self._x_time > self.config.link_timeout_s
+
+    def _refuse(self, reason: str) -> CommandResult:
+        self.counters.refused_commands += 1
+        return CommandResult(False, reason)
+
+    def _arm_check(self, now_s: float) -> str:
+        c = self.config
+        if self._stale(now_s):
+            return "no state measurement"
+        x = self._x
+        if self._status.failed:
+            return f"motor {self._status.motor} failure reported"
+        if float(np.linalg.norm(x[0:3])) > c.arm_max_speed_m_s:
+            return "vehicle moving (in the air?)"
+        if float(np.max(np.abs(x[3:6]))) > c.arm_max_rate_rad_s:
+            return "vehicle rotating"
+        if max(abs(float(x[6])), abs(float(x[7]))) > c.arm_max_tilt_rad:
+            return "vehicle not level"
+        return ""
+
+    def _enter(self, phase: Phase, now_s: float, event: str) -> None:
+        self.phase = phase
+        self._phase_since = now_s
+        self._land_since = None
+        self._events.append(event)
+
+    def _disarm(self, now_s: float, event: str) -> None:
+        self._enter(Phase.DISARMED, now_s, event)
+        self._disarm_at = None
+        self._pos, self._vel, self._acc, self._target = math.nan, 0.0, 0.0, None
+
+    def _to_ground_idle(self, now_s: float, event: str) -> None:
+        """ARMED_IDLE from wherever the rotors are: ramp down to idle, auto-disarm after LND_DISARM_S."""
+        x = self._x
+        if x is not None:
+            self._n_ref = np.maximum(x[12:18], 0.0).copy()
+        self._n_goal = self.config.idle_speed_fraction * self._n_h
+        self._enter(Phase.ARMED_IDLE, now_s, event)
+        d = self.config.land_disarm_s
+        self._disarm_at = now_s + d if d > 0 else None
+        self._pos, self._vel, self._acc, self._target = math.nan, 0.0, 0.0, None
+
+    def _height(self, up_m: float) -> str:
+        if self.home is None:
+            return f"{up_m:.1f} m"
+        return f"{up_m - self.home.up_m:.1f} m above home"
+
+    def _capture_hold(self, x: np.ndarray) -> None:
+        self._hold = HoldPoint(float(x[X_DX]), float(x[X_DY]), float(x[X_DZ]), float(x[X_YAW]))
+
+    def _start_land(self, now_s: float, event: str) -> None:
+        x = self._x
+        if self.phase is Phase.FAILSAFE:
+            # Restart from the measurement: the profile stood still while the state was missing.
+            self._capture_hold(x)
+            self._pos = float(x[X_DZ])
+            self._vel = min(max(float(x[X_VZ]), -self.config.land_speed_m_s), self.config.takeoff_speed_m_s)
+            self._acc = 0.0
+            self._reset_pending = True
+        else:
+            self._hold = HoldPoint(float(x[X_DX]), float(x[X_DY]), self._hold.up_m, self._hold.yaw_rad)
+        self._target = None
+        self._enter(Phase.LAND, now_s, event)
+
+    def _ground_step(self, now_s: float, dt: float, valid: bool) -> np.ndarray | None:
+        """Rotor-speed loop of the ground phases; SPOOLUP hands over to the MPC (returns None) when
+        every rotor is at the hand-over speed."""
+        c = self.config
+        step = c.spool_rate_rad_s2 * dt
+        self._n_ref = np.clip(self._n_goal, self._n_ref - step, self._n_ref + step)
+        n = self._x[12:18] if self._x is not None else self._n_ref
+        if self.phase is Phase.SPOOLUP:
+            at_speed = bool(np.all(n >= c.handover_speed_fraction * self._n_h))
+            if valid and (at_speed or float(self._x[X_VZ]) > c.liftoff_speed_m_s):
+                x = self._x
+                self._capture_hold(x)
+                self._pos, self._vel, self._acc = float(x[X_DZ]), 0.0, 0.0
+                self._target = self._takeoff_target
+                self._reset_pending = True
+                why = "rotors at hover speed" if at_speed else "lifting off"
+                self._enter(Phase.TAKEOFF, now_s, f"{why}: climbing")
+                return None
+            if now_s - self._phase_since > c.spoolup_timeout_s:
+                self._to_ground_idle(now_s, "takeoff aborted: rotors did not reach hover speed")
+        u = self._K * self._n_ref**2 + c.speed_loop_gain_1_s * (self._n_ref - n)
+        return np.clip(u, 0.0, self._u_cap)
+
+    def _air_step(self, now_s: float, dt: float, x: np.ndarray) -> None:
+        """Advance the vertical profile; TAKEOFF -> HOVER_HOLD at the target; touchdown in LAND."""
+        c = self.config
+        v0 = self._vel
+        self._pos, self._vel = profile_step(
+            self._pos, self._vel, self._target, c.takeoff_speed_m_s, c.land_speed_m_s, c.vertical_accel_m_s2, dt
+        )
+        self._acc = (self._vel - v0) / dt if dt > 0 else 0.0
+        if self.phase is Phase.TAKEOFF and self._pos == self._target and self._vel == 0.0:
+            self._enter(Phase.HOVER_HOLD, now_s, f"takeoff complete: hover hold at {self._height(self._pos)}")
+        elif self.phase is Phase.LAND:
+            descending = self._vel <= -0.9 * c.land_speed_m_s
+            slow = abs(float(x[X_VZ])) < c.land_detect_speed_m_s
+            low = self.home is None or float(x[X_DZ]) - self.home.up_m < c.land_detect_height_m
+            if descending and slow:
+                if self._land_since is None:
+                    self._land_since = now_s
+                held_s = now_s - self._land_since
+                thrust_share = float(np.sum(x[12:18] ** 2)) / (N_ROTORS * self._n_h**2)
+                pushing = thrust_share < c.land_detect_thrust_fraction
+                if (low and held_s >= c.land_detect_s) or (pushing and held_s >= c.land_detect_anywhere_s):
+                    self.counters.touchdowns += 1
+                    self._to_ground_idle(now_s, "touchdown: motors to idle")
+            else:
+                self._land_since = None
+
+
+@dataclass(frozen=True)
+class FlightStep:
+    """What one autopilot step sends: ``u`` (6,) rad/s^2, with the commander's and (if it ran) the
+    controller's outputs."""
+
+    u: np.ndarray
+    commander: CommanderOutput
+    control: ControlOutput | None = field(default=None)
+
+
+def flight_step(
+    commander: Commander,
+    controller: HoverController,
+    now_s: float,
+    x: np.ndarray | None,
+    status: FailureStatus = HEALTHY,
+    u_prev: np.ndarray | None = None,
+) -> FlightStep:
+    """Commander then (when it says so) the hover controller: the autopilot's whole control step.
+
+    ``x`` (18,) measured state or None; ``u_prev`` (6,) the command sent on the previous step.
+    """
+    out = commander.update(now_s, x, status, u_prev)
+    if out.u is not None:
+        return FlightStep(out.u, out, None)
+    if out.reset_controller:
+        controller.reset()
+    controller.set_hold(*out.hold)
+    ctrl = controller.update(np.asarray(x, dtype=float), status)
+    return FlightStep(ctrl.u, out, ctrl)
