@@ -353,7 +353,7 @@ class PlantProcess:
 
     def metrics(self) -> dict:
         """The same metrics object as ``python -m sitl.run --json`` (controller-side fields are None)."""
-        from sitl.harness import RunResult, metrics
+        from sitl.metrics import RunResult, metrics
 
         r = self._rec
         K = len(r["t_s"])

@@ -1,0 +1,116 @@
+"""Run results and the paper's metrics (Table 5 RMSE, recovery), shared by the harness and the plant process.
+
+No autopilot import here: the plant process computes its metrics with this module alone.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+# Settling band for settle_time_s: every rigid-body velocity inside it from then on.
+SETTLE_SPEED_M_S = 0.02
+SETTLE_RATE_DEG_S = 0.2
+RECOVERY_MAX_SETTLE_S = 10.0
+RECOVERY_MAX_ALT_LOSS_M = 1.0
+RECOVERY_MAX_TILT_DEG = 15.0
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """Recorded time series of a closed-loop run. Row k is the state at t_s[k] and the command
+    applied from t_s[k] to t_s[k+1]. Shapes: t_s (K,), x (K, 18), u (K, 6), u_max_true (K, 6),
+    u_max_ctrl (K, 6), power_pct (K, 6), rho (K,), ref (K, 4) for x3..x6, solve_s (S,) wall time
+    of each step that solved a QP.
+    """
+
+    case: str
+    controller: str
+    plant: str
+    dt_s: float
+    t_s: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    u_max_true: np.ndarray
+    u_max_ctrl: np.ndarray
+    power_pct: np.ndarray
+    rho: np.ndarray
+    ref: np.ndarray
+    solve_s: np.ndarray
+    step_s: np.ndarray
+    wall_s: float
+    qp_failures: int
+    fallback_steps: int
+    statuses: tuple = ()  # FailureStatus per step (harness runs)
+
+
+def _settle_time(t: np.ndarray, x: np.ndarray) -> float:
+    speed_ok = np.all(np.abs(x[:, 0:3]) <= SETTLE_SPEED_M_S, axis=1)
+    rate_ok = np.all(np.abs(np.degrees(x[:, 3:6])) <= SETTLE_RATE_DEG_S, axis=1)
+    ok = speed_ok & rate_ok
+    if not ok[-1]:
+        return math.inf
+    bad = np.flatnonzero(~ok)
+    return 0.0 if bad.size == 0 else float(t[bad[-1] + 1])
+
+
+def metrics(r: RunResult) -> dict:
+    """The paper's Table 5 metrics plus recovery figures (JSON-able)."""
+    x = r.x
+    rms = lambda a: float(np.sqrt(np.mean(a**2)))  # noqa: E731
+    rmse = {
+        "vx_m_s": rms(x[:, 0]),
+        "vy_m_s": rms(x[:, 1]),
+        "vz_m_s": rms(x[:, 2]),
+        "pitch_rate_deg_s": rms(np.degrees(x[:, 3])),
+        "roll_rate_deg_s": rms(np.degrees(x[:, 4])),
+        "yaw_rate_deg_s": rms(np.degrees(x[:, 5])),
+    }
+    rmse["sum"] = float(sum(rmse.values()))
+    peak_idx = np.unravel_index(np.argmax(r.power_pct), r.power_pct.shape)
+    alt = x[:, 11]
+    settle = _settle_time(r.t_s, x)
+    alt_loss = float(max(0.0, alt[0] - alt.min()))
+    max_tilt = float(np.degrees(np.max(np.abs(x[:, 6:8]))))
+    violation = float(max(np.max(-r.u), np.max(r.u - r.u_max_true), 0.0))
+    finite = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(r.u)))
+    recovered = bool(
+        finite
+        and settle <= RECOVERY_MAX_SETTLE_S
+        and alt_loss <= RECOVERY_MAX_ALT_LOSS_M
+        and max_tilt <= RECOVERY_MAX_TILT_DEG
+    )
+    solve_ms = 1e3 * r.solve_s if r.solve_s.size else np.array([math.nan])
+    sim_s = float(r.t_s[-1])
+    return {
+        "case": r.case,
+        "controller": r.controller,
+        "plant": r.plant,
+        "sim_s": sim_s,
+        "wall_s": r.wall_s,
+        "realtime_factor": sim_s / r.wall_s if r.wall_s > 0 else math.inf,
+        "rmse": rmse,
+        "peak_motor_power_pct": float(r.power_pct[peak_idx]),
+        "peak_power_motor": int(peak_idx[1]) + 1,
+        "max_abs_vx_m_s": float(np.max(np.abs(x[:, 0]))),
+        "max_abs_vy_m_s": float(np.max(np.abs(x[:, 1]))),
+        "max_abs_vz_m_s": float(np.max(np.abs(x[:, 2]))),
+        "max_abs_yaw_deg": float(np.degrees(np.max(np.abs(x[:, 8])))),
+        "max_tilt_deg": max_tilt,
+        "altitude_loss_m": alt_loss,
+        "final_altitude_error_m": float(alt[-1] - alt[0]),
+        "settle_time_s": settle if math.isfinite(settle) else None,
+        "settle_band": {"speed_m_s": SETTLE_SPEED_M_S, "rate_deg_s": SETTLE_RATE_DEG_S},
+        "recovered": recovered,
+        "input_limit_violation_rad_s2": violation,
+        "qp_failures": r.qp_failures,
+        "fallback_steps": r.fallback_steps,
+        "solve_ms": {
+            "median": float(np.median(solve_ms)),
+            "p99": float(np.percentile(solve_ms, 99)),
+            "count": int(r.solve_s.size),
+        },
+        "final_rotor_speeds_rad_s": x[-1, 12:18].tolist(),
+    }
