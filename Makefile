@@ -17,10 +17,13 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(VPY) -m pytest
 
-# Open loop (no controller) and then the adaptive LPV-MPC saving the same failure (case 3).
+# Open loop (no controller), the adaptive LPV-MPC saving the same failure in process (case 3),
+# then the whole flight stack: plant + autopilot processes, a ground station takes off, injects
+# a motor failure over MAVLink, records, lands; plots and metrics from the recorded flight.
 demo: $(STAMP)
 	$(VPY) -m sitl.openloop --motor 1 --power 0.33 --duration 5
 	$(VPY) -m sitl.run --case case3 --out out/demo
+	$(VPY) -m gcs_tools.demo --out out/demo
 
 lint: $(STAMP)
 	$(VPY) -m ruff check .
