@@ -31,7 +31,6 @@ from evtol.cli import CliError, Parser, run_cli
 from evtol.lpv import build_all_families
 from evtol.wire import hil
 from evtol.wire.can_tcp import DEFAULT_PORT as CAN_PORT
-from evtol.wire.hil import mavlink
 
 
 def commander_config(values: dict) -> CommanderConfig:
@@ -120,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
             raise CliError(f"ground-station endpoint: {exc}") from None
         vehicle.complete = endpoint.complete
         app.on_poll = endpoint.poll
-        app.on_event = lambda text: endpoint.statustext(mavlink.MAV_SEVERITY_INFO, text)
+        app.on_event = lambda text, severity: endpoint.statustext(severity, text)
     try:
         return app.run()
     except KeyboardInterrupt:

@@ -113,7 +113,7 @@ class Autopilot:
     def __init__(self, controller: HoverController, detector: StatusSource, opts: AutopilotOptions,
                  on_step: Callable[[float, np.ndarray, FailureStatus, ControlOutput], np.ndarray | None] | None = None,
                  on_poll: Callable[[float], None] | None = None, commander: Commander | None = None,
-                 on_event: Callable[[str], None] | None = None) -> None:
+                 on_event: Callable[[str, int], None] | None = None) -> None:
         self.controller = controller
         self.commander = commander
         #: Builds a fresh commander when the plant restarts its simulation (None: keep the same one).
@@ -287,7 +287,8 @@ class Autopilot:
             for ev in events[self._n_detector_events :]:
                 self.log(ev.text)
                 if self.on_event is not None:
-                    self.on_event(ev.text)
+                    self.on_event(ev.text, mavlink.MAV_SEVERITY_CRITICAL if ev.kind == "lost" else
+                                  mavlink.MAV_SEVERITY_WARNING)
             self._n_detector_events = len(events)
         if self.commander is None:
             out = self.controller.update(x, self.status)
@@ -303,7 +304,7 @@ class Autopilot:
             for ev in fs.commander.events:
                 self.log(ev)
                 if self.on_event is not None:
-                    self.on_event(ev)
+                    self.on_event(ev, mavlink.MAV_SEVERITY_WARNING if "failure" in ev else mavlink.MAV_SEVERITY_INFO)
             out = fs.control if fs.control is not None else self.last_output
             u = fs.u
         if self.on_step is not None and out is not None:

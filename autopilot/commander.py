@@ -519,9 +519,11 @@ class Commander:
             self._valid_since = None
         self._prev_valid = valid
         if status != self._status:
-            if status.failed:
+            # Report a new failed motor or a clear; small moves of the fraction (the detector's probe
+            # pulses, estimate refinements) are the detector's to report, not a phase event.
+            if status.failed and status.motor != self._status.motor:
                 self._events.append(f"motor {status.motor} failure reported: {100 * status.power_fraction:.0f}% left")
-            else:
+            elif not status.failed and self._status.failed:
                 self._events.append("motor failure cleared")
             self._status = status
 

@@ -146,32 +146,33 @@ def send_command(session: Session, cmd: int, params: tuple[float, ...] = (), *, 
                                                       x, y, p[6]))
 
     ours = link.mav.srcSystem
+    acks: list = []  # every ACK of this exchange, via the dispatch table (none is lost between waits)
 
-    def is_ack(m) -> bool:
-        return (m.get_type() == "COMMAND_ACK" and m.command == cmd
-                and getattr(m, "target_system", 0) in (0, ours))
+    def on_ack(m) -> None:
+        if m.command == cmd and getattr(m, "target_system", 0) in (0, ours):
+            acks.append(m)
 
-    attempts = 1
-    send(0)
-    last_send = t0
-    final = None
-    progress = False
-    deadline = t0 + timeout_s
-    while final is None:
-        now = link.clock()
-        if now >= deadline:
-            break
-        m = link.wait_for(is_ack, min(0.1, deadline - now))
-        if m is not None:
-            if m.result == MAV.MAV_RESULT_IN_PROGRESS:
-                progress = True
-            else:
-                final = m
-            continue
-        if not progress and link.clock() - last_send >= ack_timeout_s and attempts <= retries:
-            send(attempts if frame is None else 0)
-            attempts += 1
-            last_send = link.clock()
+    def final_ack():
+        return next((a for a in acks if a.result != MAV.MAV_RESULT_IN_PROGRESS), None)
+
+    link.add_handler("COMMAND_ACK", on_ack)
+    try:
+        attempts = 1
+        send(0)
+        last_send = t0
+        deadline = t0 + timeout_s
+        while final_ack() is None and link.clock() < deadline:
+            link.run_for(min(0.1, max(0.0, deadline - link.clock())), until=lambda: final_ack() is not None)
+            progress = bool(acks)
+            if (final_ack() is None and not progress and link.clock() - last_send >= ack_timeout_s
+                    and attempts <= retries):
+                send(attempts if frame is None else 0)
+                attempts += 1
+                last_send = link.clock()
+    finally:
+        link.remove_handler("COMMAND_ACK", on_ack)
+    final = final_ack()
+    progress = any(a.result == MAV.MAV_RESULT_IN_PROGRESS for a in acks)
     result = None if final is None else final.result
     if result != MAV.MAV_RESULT_ACCEPTED:
         # The autopilot sends the reason right after the ACK; give it a moment to arrive.
@@ -196,12 +197,22 @@ class HoverReport:
     armed_here: bool
 
 
+_BOOTING = (MAV.MAV_STATE_UNINIT, MAV.MAV_STATE_BOOT)
+
+
 def _wait_initial_state(session: Session, timeout_s: float) -> None:
-    ok = session.wait_state(lambda s: s.armed is not None and s.landed_state is not None
-                            and s.position_ned_m is not None, timeout_s)
-    if not ok:
-        missing = [n for n, v in (("HEARTBEAT", session.state.armed), ("EXTENDED_SYS_STATE",
-                   session.state.landed_state), ("LOCAL_POSITION_NED", session.state.position_ned_m)) if v is None]
+    """Wait until the vehicle has booted (a HEARTBEAT past MAV_STATE_BOOT: before its first state the
+    autopilot reports BOOT, disarmed) and its landed state and position are known."""
+
+    def known(s: TelemetryState) -> bool:
+        return (s.armed is not None and s.system_status not in _BOOTING and s.landed_state is not None
+                and s.position_ned_m is not None)
+
+    if not session.wait_state(known, timeout_s):
+        st = session.state
+        missing = [n for n, ok in (("HEARTBEAT past BOOT", st.armed is not None and st.system_status not in _BOOTING),
+                                   ("EXTENDED_SYS_STATE", st.landed_state is not None),
+                                   ("LOCAL_POSITION_NED", st.position_ned_m is not None)) if not ok]
         raise ToolError(f"no {', '.join(missing)} from the vehicle within {timeout_s:g} s")
 
 

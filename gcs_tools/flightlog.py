@@ -43,6 +43,7 @@ from gcs_tools.tlog import TlogRecord, TlogStats, read_tlog
 __all__ = ["FlightLog", "FlightEvent", "load_flight", "build_flight", "flight_metrics", "FlightLogError"]
 
 _SESSION_RESET_S = 1.0
+_TEXT_MARGIN_S = 0.05
 MOTOR_TAGS = ("FR", "FL", "MR", "ML", "RR", "RL")
 
 
@@ -300,6 +301,7 @@ def flight_metrics(log: FlightLog, hover_power_W: float, t_from: float | None = 
         "altitude_loss_m": float(max(0.0, alt[0] - alt.min())),
         "final_altitude_error_m": float(alt[-1] - alt[0]),
         "detected_at_s": det[0].t_s if det else None,
+        # texts carry the last time seen before them: allow one telemetry period before the window
         "failure_texts": [e.text for e in log.events if e.kind == "text" and "lost power" in e.text
-                          and t[0] <= e.t_s <= t[-1]],
+                          and t[0] - _TEXT_MARGIN_S <= e.t_s <= t[-1]],
     }

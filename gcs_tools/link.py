@@ -233,6 +233,7 @@ class MavLink:
         self._hb_period = 1.0 / heartbeat_hz if heartbeat_hz > 0 else None
         self._next_hb = 0.0
         self._closed = False
+        self._unseen: deque = deque(maxlen=_MAX_DATAGRAMS_PER_POLL * 4)
 
     # ---------------------------------------------------------------- lifecycle
     def close(self) -> None:
@@ -375,12 +376,22 @@ class MavLink:
 
     # ---------------------------------------------------------------- bounded waits
     def wait_for(self, pred: Callable[[object], bool], timeout_s: float) -> object | None:
-        """The first new message for which ``pred`` is true, or None after ``timeout_s`` (monotonic)."""
+        """The first message for which ``pred`` is true, or None after ``timeout_s`` (monotonic).
+
+        Messages read in the same batch after the match are kept and looked at first by the next
+        ``wait_for``, so two consecutive waits never lose a message between them (every message has
+        already gone through the handlers and the cache either way)."""
         deadline = self.clock() + timeout_s
         while True:
-            left = deadline - self.clock()
-            for m in self.poll(min(0.05, max(0.0, left))):
+            while self._unseen:
+                m = self._unseen.popleft()
                 if pred(m):
+                    return m
+            left = deadline - self.clock()
+            batch = self.poll(min(0.05, max(0.0, left)))
+            for i, m in enumerate(batch):
+                if pred(m):
+                    self._unseen.extend(batch[i + 1 :])
                     return m
             if left <= 0:
                 return None
