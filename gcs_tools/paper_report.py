@@ -104,17 +104,17 @@ def _claims(s: Suite) -> list[tuple[str, bool, str]]:
     f5l = m[_key("fig5", "ampc", "lpv")]
     out.append(("fig5: V_z converges within 5 s", f5["settle_time_s"] is not None and f5["settle_time_s"] <= 5.0,
                 f"settle {f5['settle_time_s']:.2f} s" if f5["settle_time_s"] is not None else "not settled"))
-    out.append(("fig5: peak |V_z| of the order of the paper's 0.127 m/s (rigid body) and 0.119 m/s (LPV)",
+    out.append(("fig5: peak V_z drop of the order of the paper's 0.127 m/s (rigid body) and 0.119 m/s (LPV)",
                 0.1 * 0.127 <= f5["max_abs_vz_m_s"] <= 10 * 0.127,
                 f"ours {f5['max_abs_vz_m_s']:.3f} m/s (nonlinear), {f5l['max_abs_vz_m_s']:.3f} m/s (LPV plant)"))
     rel = abs(f5["max_abs_vz_m_s"] - f5l["max_abs_vz_m_s"]) / max(f5["max_abs_vz_m_s"], 1e-12)
     out.append(("fig5: LPV-plant and nonlinear-plant runs differ little (paper: 0.119 vs 0.127 m/s, 6%)",
-                rel < 0.25, f"peak |V_z| differs by {100 * rel:.1f}%; RMSE sums {f5['rmse']['sum']:.4f} vs "
+                rel < 0.25, f"peak V_z drop differs by {100 * rel:.1f}%; RMSE sums {f5['rmse']['sum']:.4f} vs "
                 f"{f5l['rmse']['sum']:.4f}"))
     n = r[_key("fig5")].x[:, 12:18]
     d16 = float(np.max(np.abs(n[:, 0] - n[:, 5])))
     out.append(("fig5: rotors 1 (FR) and 6 (RL) stay together", d16 < 2.0,
-                f"max |n1 - n6| = {d16:.2f} rad/s (final {abs(n[-1, 0] - n[-1, 5]):.3f} rad/s)"))
+                f"max abs(n1 - n6) = {d16:.2f} rad/s (final {abs(n[-1, 0] - n[-1, 5]):.3f} rad/s)"))
     a3, c3 = m[_key("case3")]["rmse"]["sum"], m[_key("case3", "mpc")]["rmse"]["sum"]
     out.append(("Adaptive beats conventional MPC on case 3 (paper: 8.77% lower RMSE sum)", a3 < c3,
                 f"AMPC {a3:.4f} vs MPC {c3:.4f}: {100 * (1 - a3 / c3):.2f}% lower"))
@@ -172,6 +172,51 @@ def _figures(s: Suite, figdir: Path) -> list[Path]:
     return out
 
 
+def _model_spread() -> dict:
+    """How much the LPV family changes from rho = 1 to rho = 3 (motor 1): what adaptation can gain."""
+    from evtol.airframe import load_airframe
+    from evtol.lpv import build_family
+
+    fam = build_family(load_airframe(), 1)
+    A1, A3 = fam.Ac[0], fam.Ac[2]
+    dA = np.linalg.norm(A3 - A1) / np.linalg.norm(A1)
+    slope = np.linalg.norm(A3[:6, 12]) / np.linalg.norm(A1[:6, 12])  # failed rotor's thrust/moment slope
+    dB = np.linalg.norm(fam.Bc[2] - fam.Bc[0]) / np.linalg.norm(fam.Bc[0])
+    return {"A_rel": float(dA), "failed_rotor_slope_ratio": float(slope), "B_rel": float(dB)}
+
+
+def _discussion(suites: list[Suite]) -> list[str]:
+    sp = _model_spread()
+    lines = ["## Why our numbers differ from the paper's", ""]
+    lines += [
+        "- **The plant is a reconstruction.** The paper publishes masses, inertias, the hover speed and the "
+        "Table 2 trims, not its geometry, rotor coefficients or drag. Our trims match Table 2 to 0.1%, but the "
+        "moment arms, yaw authority and damping are ours (docs/model.md), and Table 4's weights were calibrated "
+        "on the paper's plant, not ours.",
+        "- **With Table 4 exactly the controller is much more aggressive than the paper's.** Its 20 ms horizon "
+        "with Q = 20000^2 on the rates cancels the gust's pitch rate in a fraction of a second, so our RMSE sums are "
+        "well below the paper's and the motors touch the 200% peak-power cap in every case (the paper: 108.9% to "
+        "158.1%). The `calibrated` preset softens the pitch/roll-rate weights and shows the paper's power trend.",
+        f"- **Adaptation gains little on our model.** From rho = 1 to rho = 3 the continuous A changes by "
+        f"{100 * sp['A_rel']:.1f}% (Frobenius norm) and B by {100 * sp['B_rel']:.1f}% (u enters the spin equation "
+        "and the yaw reaction with constant gains); what changes is the failed rotor's column (its thrust and moment "
+        f"slope 2 k_T n falls to {sp['failed_rotor_slope_ratio']:.2f} of the healthy value) and the spin damping "
+        "-2 K n of the slowed rotors. On a 20 ms horizon, with the failed rotor's input at its bound through most of "
+        "the transient, the conventional MPC's model error costs little: our AMPC beats the MPC by far less than "
+        "the paper's 8.77% (tables above).",
+        "- **Yaw comes from the motor torque reaction.** In our model u drives yaw directly (-I_p s u), the fastest "
+        "yaw actuator; when the failed motor's torque drops, the MPC corrects the yaw imbalance with the partner "
+        "rotor first, which is why rotors 1 and 6 part during the transient (they meet again at the Table 2 trim), "
+        "and why the mid-left failure (cases 4, 5) shows some yaw where the paper shows none. A quasi-steady "
+        "drag-torque yaw (`effects.torque_reaction = 0`) leaves yaw with far less authority on this horizon and "
+        "case 3 then does not settle within 20 s.",
+        "- **The schedule is capped at the failure's equilibrium** (docs/controller.md): without it our runs drift "
+        "along the continuum of trims; the paper does not discuss it.",
+        "",
+    ]
+    return lines
+
+
 def write_report(suites: list[Suite], docs: Path, command: str) -> Path:
     figdir = docs / "figures"
     lines = [
@@ -207,6 +252,7 @@ def write_report(suites: list[Suite], docs: Path, command: str) -> Path:
         for path in _figures(s, figdir):
             lines.append(f"![{path.stem}](figures/{path.name})")
         lines.append("")
+    lines += _discussion(suites)
     out = docs / "results.md"
     out.write_text("\n".join(lines) + "\n")
     (docs / "results.json").write_text(json.dumps(
