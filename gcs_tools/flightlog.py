@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink import mavutil
 
+from evtol.metrics import table5_rmse
 from gcs_tools.link import StatusTextAssembler, mavlink
 from gcs_tools.telemetry import N_MOTORS, RPM_TO_RAD_S, quat_to_dcm
 from gcs_tools.tlog import TlogRecord, TlogStats, read_tlog
@@ -263,18 +264,7 @@ def flight_metrics(log: FlightLog, hover_power_W: float, t_from: float | None = 
     if np.isnan(x[:, 0:6]).any():
         raise FlightLogError("the window has samples without attitude or rates")
 
-    def rms(a: np.ndarray) -> float:
-        return float(np.sqrt(np.mean(a**2)))
-
-    rmse = {
-        "vx_m_s": rms(x[:, 0]),
-        "vy_m_s": rms(x[:, 1]),
-        "vz_m_s": rms(x[:, 2]),
-        "pitch_rate_deg_s": rms(np.degrees(x[:, 3])),
-        "roll_rate_deg_s": rms(np.degrees(x[:, 4])),
-        "yaw_rate_deg_s": rms(np.degrees(x[:, 5])),
-    }
-    rmse["sum"] = float(sum(rmse.values()))
+    rmse = table5_rmse(x)
     psel = _window(log.power_t_s, t_from, t_to)
     if psel.any():
         pct = 100.0 * log.motor_power_W[psel] / hover_power_W

@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from evtol.metrics import table5_rmse
+
 # Settling band for settle_time_s: every rigid-body velocity inside it from then on.
 SETTLE_SPEED_M_S = 0.02
 SETTLE_RATE_DEG_S = 0.2
@@ -59,16 +61,7 @@ def _settle_time(t: np.ndarray, x: np.ndarray) -> float:
 def metrics(r: RunResult) -> dict:
     """The paper's Table 5 metrics plus recovery figures (JSON-able)."""
     x = r.x
-    rms = lambda a: float(np.sqrt(np.mean(a**2)))  # noqa: E731
-    rmse = {
-        "vx_m_s": rms(x[:, 0]),
-        "vy_m_s": rms(x[:, 1]),
-        "vz_m_s": rms(x[:, 2]),
-        "pitch_rate_deg_s": rms(np.degrees(x[:, 3])),
-        "roll_rate_deg_s": rms(np.degrees(x[:, 4])),
-        "yaw_rate_deg_s": rms(np.degrees(x[:, 5])),
-    }
-    rmse["sum"] = float(sum(rmse.values()))
+    rmse = table5_rmse(x)
     peak_idx = np.unravel_index(np.argmax(r.power_pct), r.power_pct.shape)
     alt = x[:, 11]
     settle = _settle_time(r.t_s, x)
