@@ -12,6 +12,7 @@ $(STAMP): pyproject.toml
 	test -x $(VPY) || $(PY) -m venv $(VENV)
 	$(VPY) -m pip install --quiet --upgrade pip
 	$(VPY) -m pip install --quiet -e '.[dev]'
+	$(VPY) -m pip install --quiet --no-deps MAVProxy==1.8.75
 	touch $(STAMP)
 
 test: $(STAMP)

@@ -146,6 +146,8 @@ class Autopilot:
         self._lost_since: float | None = None
         self._sel: selectors.BaseSelector | None = None
         self._last_poll_wall = 0.0
+        self._gcs_clock = 0.0
+        self._gcs_sim_ref = 0.0
         self._first_state_seen = False
         self._n_detector_events = 0
 
@@ -268,6 +270,7 @@ class Autopilot:
         self._first_state_seen = False
         self._u_prev = np.full(6, self.controller.airframe.hover_input_rad_s2)
         self.counters.last_step = -1
+        self._gcs_sim_ref = 0.0
 
     def _control(self, k: int, odom, statuses: dict[int, EscStatus]) -> None:
         t0 = time.perf_counter()
@@ -324,8 +327,16 @@ class Autopilot:
         self.load_fraction = 0.99 * self.load_fraction + 0.01 * (time.perf_counter() - t0) / (DT_US * 1e-6)
 
     def _poll_gcs(self) -> None:
-        self._last_poll_wall = time.monotonic()
-        self.on_poll(self.now_s)
+        """Poll the ground-station endpoint on a monotonic clock that follows simulated time while the
+        plant steps and wall time while it does not (no plant, a paused or lost link), so heartbeats
+        and telemetry keep going when the ground station needs them most."""
+        wall = time.monotonic()
+        d_sim = self.now_s - self._gcs_sim_ref
+        d_wall = wall - self._last_poll_wall if self._last_poll_wall else 0.0
+        self._gcs_clock += d_sim if d_sim > 0 else d_wall
+        self._gcs_sim_ref = self.now_s
+        self._last_poll_wall = wall
+        self.on_poll(self._gcs_clock)
 
     def _send(self, k: int, u: np.ndarray) -> None:
         """The six ESC commands of step k (finite, never negative)."""
@@ -344,7 +355,7 @@ class Autopilot:
                         self.log("plant not reachable; exiting")
                         return 0
                     if self.on_poll is not None:
-                        self.on_poll(self.now_s)
+                        self._poll_gcs()
                     time.sleep(0.1)
                     continue
             try:

@@ -399,6 +399,7 @@ class GcsEndpoint:
             "MISSION_REQUEST_INT": self._on_mission_request,
             "MISSION_REQUEST": self._on_mission_request,
             "MISSION_ACK": self._on_ignored,
+            "FILE_TRANSFER_PROTOCOL": self._on_ftp,
         }
         self._commands: dict[int, Callable[[_Link, _Command], tuple[object, list]]] = {
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
@@ -615,6 +616,28 @@ class GcsEndpoint:
 
     def _on_ignored(self, lk: _Link, m) -> None:
         """Messages we accept silently (COMMAND_ACK, MISSION_ACK from ground stations)."""
+
+    def _on_ftp(self, lk: _Link, m) -> None:
+        """MAVLink FTP is not supported: answer every request with a NAK (FileNotFound) at once, so a
+        client that tries FTP first (MAVProxy's parameter download) falls back without waiting for its
+        retries to time out. Payload: seq u16, session u8, opcode u8, size u8, req_opcode u8,
+        burst_complete u8, padding u8, offset u32, data (size bytes)."""
+        if m.target_system not in (0, self._cfg.system_id):
+            self._stats.not_for_us += 1
+            return
+        req = bytes(m.payload)
+        if len(req) < 12:
+            return
+        seq = (req[0] | req[1] << 8) + 1
+        nak = bytearray(251)
+        nak[0], nak[1] = seq & 0xFF, (seq >> 8) & 0xFF
+        nak[2] = req[2]  # session
+        nak[3] = 129  # NAK
+        nak[4] = 1  # size: one error byte
+        nak[5] = req[3]  # the request's opcode
+        nak[12] = 10  # FileNotFound
+        lk.send(mavlink.MAVLink_file_transfer_protocol_message(0, m.get_srcSystem(), m.get_srcComponent(),
+                                                               list(nak)))
 
     # ------------------------------------------------------------------ parameter protocol
     def _param_value_msg(self, index: int):

@@ -9,6 +9,7 @@ Outputs: VehicleTelemetry snapshots for the endpoint; command outcomes. Failure 
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from collections.abc import Callable
@@ -36,6 +37,7 @@ class AutopilotVehicle:
         self.params = params
         self.complete: Callable[[object, int, str], bool] | None = None
         self._tokens = itertools.count(1)
+        self._ground_up: float | None = None
 
     @property
     def commander(self):
@@ -52,12 +54,17 @@ class AutopilotVehicle:
         failure = DetectedFailure(st.motor, float(st.power_fraction)) if st.motor is not None else None
         co = getattr(app, "last_commander", None)
         phase = None if co is None else (bool(co.armed), int(co.landed_state), co.flight_mode)
+        # Home altitude: the commander's (set at arming); before that, the first measurement taken
+        # on the ground (so altitudes do not jump at arming); none for an air start.
         home_up = 0.0
         if self.commander is not None and self.commander.home is not None:
             home_up = float(self.commander.home.up_m)
-        if x is None:
-            return VehicleTelemetry.idle_on_ground(t_us, *home) if hasattr(VehicleTelemetry, "idle_on_ground") \
-                else None  # pragma: no cover
+        elif self._ground_up is not None:
+            home_up = self._ground_up
+        elif x is not None and co is not None and int(co.landed_state) == mavlink.MAV_LANDED_STATE_ON_GROUND:
+            self._ground_up = home_up = float(x[11])
+        if x is None:  # no plant yet: a vehicle that is not ready to arm
+            return dataclasses.replace(VehicleTelemetry.idle_on_ground(t_us, *home), prearm_ok=False)
         s = design_to_plant(x)
         q = s[6:10] / np.linalg.norm(s[6:10])
         from evtol.frames import quat_to_dcm
@@ -95,6 +102,8 @@ class AutopilotVehicle:
             detected_failure=failure, home_lat_deg=home[0], home_lon_deg=home[1], home_alt_m=home[2],
             motor_voltage_V=volt, motor_current_A=curr, motor_temperature_degC=temp,
             load_fraction=float(min(1.0, max(0.0, app.load_fraction))),
+            # Ready to arm: state measurements are coming from a connected plant.
+            prearm_ok=bool(app.link_state.value == "connected"),
         )
 
     # ---- commands ---------------------------------------------------------------------------------
