@@ -91,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     t_wall0 = time.monotonic()
     try:
         procs.start("plant", "sitl.plant", "--hil-port", str(hil), "--can-port", str(can_port),
-                    "--speed-factor", args.speed_factor, "--duration", "240", "--metrics-json", str(out / "plant.json"))
+                    "--speed-factor", args.speed_factor, "--duration", "240", "--connect-timeout", "60",
+                    "--metrics-json", str(out / "plant.json"))
         procs.start("autopilot", "autopilot", "--hil-port", str(hil), "--can-port", str(can_port),
                     "--gcs-port", str(gcs), "--gcs-bind-port", str(gcs_bind), "--api-port", str(api),
                     "--api-bind-port", str(api_bind), "--reconnect-timeout", "5")

@@ -84,7 +84,7 @@ class PlantOptions:
     lockstep: bool = True
     speed_factor: float = 1.0  # math.inf = max
     duration_s: float = math.inf
-    connect_timeout_s: float = 60.0
+    connect_timeout_s: float = math.inf
     metrics_json: Path | None = None
     record: Path | None = None
     quiet: bool = False
@@ -282,7 +282,7 @@ class PlantProcess:
         o = self.opts
         n_steps = math.inf if math.isinf(o.duration_s) else int(round(o.duration_s / DT_S))
         if not self.wait_for_autopilot(o.connect_timeout_s):
-            raise CliError(f"no autopilot connected within {o.connect_timeout_s:.0f} s")
+            raise CliError(f"no autopilot connected within {o.connect_timeout_s:g} s")
         wall0 = time.perf_counter()
         sim0 = self.plant.t_s
         while self.plant.k < n_steps:
@@ -434,7 +434,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--airframe", default=None, help="plant airframe TOML (default: the paper's aircraft)")
     ap.add_argument("--metrics-json", type=Path, default=None, help="write the run's metrics here at the end")
     ap.add_argument("--record", type=Path, default=None, help="write the state/command series (.npz) at the end")
-    ap.add_argument("--connect-timeout", type=float, default=60.0, help="seconds to wait for the autopilot")
+    ap.add_argument("--connect-timeout", type=float, default=math.inf,
+                    help="seconds to wait for the autopilot (default: as long as it takes, like PX4 SITL)")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
