@@ -63,8 +63,9 @@ class AutopilotVehicle:
             home_up = self._ground_up
         elif x is not None and co is not None and int(co.landed_state) == mavlink.MAV_LANDED_STATE_ON_GROUND:
             self._ground_up = home_up = float(x[11])
-        if x is None:  # no plant yet: a vehicle that is not ready to arm
-            return dataclasses.replace(VehicleTelemetry.idle_on_ground(t_us, *home), prearm_ok=False)
+        if x is None:  # no plant yet: booting (as PX4 before its estimator runs), not ready to arm
+            return dataclasses.replace(VehicleTelemetry.idle_on_ground(t_us, *home), prearm_ok=False,
+                                       system_status=mavlink.MAV_STATE_BOOT)
         s = design_to_plant(x)
         q = s[6:10] / np.linalg.norm(s[6:10])
         from evtol.frames import quat_to_dcm

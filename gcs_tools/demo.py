@@ -115,16 +115,16 @@ def main(argv: list[str] | None = None) -> int:
     whole = json.loads(_tool("report", "report", str(tlog), "--json"))
     t_fail = whole.get("detected_at_s")
     rep = whole
-    if t_fail is not None:  # the paper's metrics over the failure and the 10 s hold after it
+    if t_fail is not None:  # the paper's metrics over the failure and the hold after it (before landing)
         rep = json.loads(_tool("report", "report", str(tlog), "--json", "--from", f"{t_fail:.3f}",
-                               "--to", f"{t_fail + 10.0:.3f}"))
+                               "--to", f"{t_fail + 8.0:.3f}"))
     (out / "report.json").write_text(json.dumps(rep, indent=1) + "\n")
     print("\nsummary")
     print(f"  flight recorded: {tlog} ({tlog.stat().st_size // 1024} KiB, "
           f"{whole.get('tlog', {}).get('sequence_gaps', '?')} sequence gaps); figures and logs in {out}/")
     print(f"  failure detected at t = {t_fail} s: {whole.get('failure_texts')}")
     r = rep.get("rmse", {})
-    print("  from the failure on (10 s): RMSE " + ", ".join(f"{k} {v:.4f}" for k, v in r.items()))
+    print("  from the failure on (8 s): RMSE " + ", ".join(f"{k} {v:.4f}" for k, v in r.items()))
     for key in ("peak_motor_power_pct", "peak_power_motor", "max_abs_vz_m_s", "altitude_loss_m"):
         if key in rep:
             print(f"  {key}: {rep[key]}")
