@@ -20,15 +20,40 @@ class CliError(Exception):
     """A user-facing error: printed as one line, exit status 2."""
 
 
-def motor_number(text: str) -> int:
-    """argparse type: a motor number 1..6."""
-    try:
-        m = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"motor must be an integer 1..6, got {text!r}") from None
-    if not 1 <= m <= 6:
-        raise argparse.ArgumentTypeError(f"motor must be 1..6, got {m}")
-    return m
+def int_in(name: str, lo: int, hi: int | None = None, note: str = "") -> Callable[[str], int]:
+    """argparse type factory: an integer in [lo, hi] (hi None: no upper bound); ``name`` and ``note``
+    (e.g. " (0 = all)") go into the one-line error."""
+    span = f"{lo}..{hi}" if hi is not None else f">= {lo}"
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer {span}{note}, got {text!r}") from None
+        if v < lo or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"{name} must be {span}{note}, got {v}")
+        return v
+
+    return parse
+
+
+def positive_number(name: str, unit: str = "") -> Callable[[str], float]:
+    """argparse type factory: a finite number > 0 (``unit``, e.g. " m above home", goes into the error)."""
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number > 0{unit}, got {text!r}") from None
+        if not math.isfinite(v) or v <= 0:
+            raise argparse.ArgumentTypeError(f"{name} must be > 0{unit}, got {text}")
+        return v
+
+    return parse
+
+
+#: argparse type: a motor number 1..6 (paper numbering).
+motor_number = int_in("motor", 1, 6)
 
 
 def fraction(text: str) -> float:

@@ -26,70 +26,21 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
-from evtol.cli import CliError, Parser, fraction, positive_seconds
+from evtol.cli import CliError, Parser, fraction, int_in, positive_number, positive_seconds
 
 EXIT_FAILED = 1
 EXIT_USAGE = 2
 PROG = "python -m gcs_tools"
 
 
-def _port(text: str) -> int:
-    try:
-        p = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"port must be an integer 1..65535, got {text!r}") from None
-    if not 1 <= p <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be 1..65535, got {p}")
-    return p
-
-
-def _motor_or_all(text: str) -> int:
-    try:
-        m = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"motor must be an integer 0..6 (0 = all), got {text!r}") from None
-    if not 0 <= m <= 6:
-        raise argparse.ArgumentTypeError(f"motor must be 1..6 (or 0 = all), got {m}")
-    return m
-
-
-def _altitude(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"altitude must be a number of metres > 0, got {text!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise argparse.ArgumentTypeError(f"altitude must be > 0 m above home, got {text}")
-    return v
-
-
-def _positive(what: str):
-    """argparse type factory: a finite number > 0 (``what`` names it in the error)."""
-
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{what} must be a number > 0, got {text!r}") from None
-        if not math.isfinite(v) or v <= 0:
-            raise argparse.ArgumentTypeError(f"{what} must be > 0, got {text}")
-        return v
-
-    return parse
-
-
-def _frames(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"frames must be an integer >= 1, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"frames must be >= 1, got {n}")
-    return n
+_port = int_in("port", 1, 65535)
+_motor_or_all = int_in("motor", 0, 6, " (0 = all)")
+_altitude = positive_number("altitude", " m above home")
+_positive = positive_number
+_frames = int_in("frames", 1)
 
 
 def _any_float(text: str) -> float:
