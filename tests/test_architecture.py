@@ -34,9 +34,9 @@ def test_package_never_imports_the_forbidden_packages(package, forbidden):
     assert not bad, bad
 
 
-def test_only_the_harness_and_the_run_cli_of_sitl_import_the_autopilot():
+def test_only_the_in_process_harness_and_its_clis_import_the_autopilot():
     users = {f for f, names in _imports("sitl").items() if "autopilot" in names}
-    assert users <= {"sitl/harness.py", "sitl/run.py"}, users
+    assert users <= {"sitl/harness.py", "sitl/run.py", "sitl/campaign.py"}, users
 
 
 def test_the_plant_process_does_not_load_the_autopilot():
