@@ -1186,6 +1186,9 @@ class GcsEndpoint:
                for k, p in enumerate(tel.motor_power_W)]
         fraction = 1.0 if tel.detected_failure is None else tel.detected_failure.remaining_power_fraction
         out.append(mavlink.MAVLink_named_value_float_message(t, b"FD_PWR", fraction))
+        if tel.mpc_references is not None:
+            for name, v in zip((b"REF_VZ", b"REF_Q", b"REF_P", b"REF_R"), tel.mpc_references, strict=True):
+                out.append(mavlink.MAVLink_named_value_float_message(t, name, _float32_or_nan(v)))
         return out
 
     def _build_named_ints(self, tel: VehicleTelemetry, now_us: int) -> list:

@@ -87,6 +87,9 @@ class AutopilotVehicle:
             status = mavlink.MAV_STATE_EMERGENCY if severe else mavlink.MAV_STATE_CRITICAL
         if app.link_state.value == "failsafe":
             status = mavlink.MAV_STATE_CRITICAL
+        out = app.last_output
+        running = co is None or co.u is None  # the MPC computes the command (not a ground phase)
+        refs = tuple(float(v) for v in out.dx_ref[2:6]) if (out is not None and running) else None
         elec = app.electrical
         volt = tuple(float(elec[i].voltage_V) if i in elec else math.nan for i in range(1, 7))
         curr = tuple(float(elec[i].current_A) if i in elec else math.nan for i in range(1, 7))
@@ -105,6 +108,7 @@ class AutopilotVehicle:
             load_fraction=float(min(1.0, max(0.0, app.load_fraction))),
             # Ready to arm: state measurements are coming from a connected plant.
             prearm_ok=bool(app.link_state.value == "connected"),
+            mpc_references=refs,
         )
 
     # ---- commands ---------------------------------------------------------------------------------

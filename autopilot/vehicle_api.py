@@ -222,12 +222,17 @@ class VehicleTelemetry:
     prearm_ok: bool = True
     load_fraction: float = 0.0
     throttle_fraction: float = math.nan
+    #: The MPC's references of eq. (15) for Table 3's x3..x6 (vertical speed m/s, pitch, roll and yaw
+    #: rate rad/s), streamed as NAMED_VALUE_FLOAT REF_VZ, REF_Q, REF_P, REF_R; None when the MPC is idle.
+    mpc_references: tuple[float, float, float, float] | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.time_usec, bool) or not isinstance(self.time_usec, int) or self.time_usec < 0:
             raise ValueError(f"VehicleTelemetry.time_usec must be an int >= 0, got {self.time_usec!r}")
         if not isinstance(self.armed, bool):
             raise ValueError("VehicleTelemetry.armed must be a bool")
+        if self.mpc_references is not None and len(self.mpc_references) != 4:
+            raise ValueError("VehicleTelemetry.mpc_references must be None or 4 numbers (vz, q, p, r)")
         if not _is_enum_value(self.landed_state, "MAV_LANDED_STATE"):
             raise ValueError(f"VehicleTelemetry.landed_state {self.landed_state!r} is not a MAV_LANDED_STATE")
         if not _is_enum_value(self.system_status, "MAV_STATE"):

@@ -77,6 +77,9 @@ class FlightLog:
     stats: TlogStats | None = None
     sessions: int = 1
     message_counts: dict[str, int] = field(default_factory=dict)
+    #: The MPC's references (NAMED_VALUE_FLOAT REF_*): times (R,) and (R, 4) = vz m/s, q, p, r rad/s.
+    ref_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    refs: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
 
     @property
     def duration_s(self) -> float:
@@ -84,6 +87,9 @@ class FlightLog:
 
     def first_detection(self) -> FlightEvent | None:
         return next((e for e in self.events if e.kind == "detected"), None)
+
+
+_REF_NAMES = ("REF_VZ", "REF_Q", "REF_P", "REF_R")
 
 
 class _Builder:
@@ -99,6 +105,8 @@ class _Builder:
         self.quat: list[tuple] = []  # (t, w, x, y, z)
         self.esc: list[tuple] = []  # (t, n1..n6)
         self.pwr: list[tuple] = []  # (t, p1..p6)
+        self.refs: list[tuple] = []  # (t, vz_ref, q_ref, p_ref, r_ref): the MPC's eq. (15) references
+        self.ref_now: dict[str, float] = {}
         self.n_now = [math.nan] * N_MOTORS
         self.p_now: dict[int, float] = {}
         self.p_time = math.nan
@@ -154,6 +162,12 @@ class _Builder:
 
     def _named_float(self, m) -> None:
         name = m.name
+        if name in _REF_NAMES:
+            self.ref_now[name] = float(m.value)
+            if len(self.ref_now) == len(_REF_NAMES) and not math.isnan(self.t):
+                self.refs.append((self.t, *(self.ref_now[n] for n in _REF_NAMES)))
+                self.ref_now = {}
+            return
         if not (name.startswith("MOT") and name.endswith("_PWR") and name[3:-4].isdigit()):
             return
         k = int(name[3:-4])
@@ -215,9 +229,10 @@ def build_flight(records: list[TlogRecord], stats: TlogStats | None = None) -> F
         x[:, 12:18] = _interp(t, esc[:, 0], esc[:, 1:])
     b._flush_power()
     pwr = np.array(b.pwr, float).reshape(-1, 1 + N_MOTORS)
+    refs = np.array(b.refs, float).reshape(-1, 5)
     return FlightLog(t_s=t, x=x, vel_ned_m_s=vel_ned, esc_t_s=esc[:, 0], rotor_speed_rad_s=esc[:, 1:],
                      power_t_s=pwr[:, 0], motor_power_W=pwr[:, 1:], events=b.events, stats=stats,
-                     sessions=b.sessions + 1, message_counts=dict(b.counts))
+                     sessions=b.sessions + 1, message_counts=dict(b.counts), ref_t_s=refs[:, 0], refs=refs[:, 1:])
 
 
 def _euler_q(roll: float, pitch: float, yaw: float) -> np.ndarray:

@@ -5,8 +5,8 @@ gcs_tools/flightlog.py:
 
 - ``velocities.png``: rigid-body velocities and rates, six panels (Figs. 6, 7, 9): body velocities from
   LOCAL_POSITION_NED rotated with ATTITUDE_QUATERNION, rates from ATTITUDE (``plots.plot_velocities``);
-- ``rates.png``: pitch, roll and yaw rate (deg/s). The autopilot does not stream the MPC's rate
-  references (eq. 15), so the rates are drawn alone; Fig. 9's dashed references need them;
+- ``rates.png``: pitch, roll and yaw rate (deg/s) with the MPC's eq. (15) references dashed (Fig. 9),
+  from NAMED_VALUE_FLOAT REF_Q / REF_P / REF_R when the log has them;
 - ``rotor_speeds.png``: rotor speeds from ESC_TELEMETRY rpm (Figs. 8, 10; ``plots.plot_rotor_speeds``);
 - ``motor_power.png``: motor shaft power in % of hover power from NAMED_VALUE_FLOAT MOTn_PWR
   (``plots.plot_motor_power``);
@@ -45,14 +45,18 @@ def _rates(t: np.ndarray, x: np.ndarray, log: FlightLog, path: Path, title: str)
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    sel = (log.ref_t_s >= t[0]) & (log.ref_t_s <= t[-1]) if log.ref_t_s.size else np.zeros(0, bool)
     for ax, (label, idx) in zip(axes, [("pitch rate (deg/s)", 3), ("roll rate (deg/s)", 4),
                                        ("yaw rate (deg/s)", 5)], strict=True):
-        ax.plot(t, np.degrees(x[:, idx]), lw=1.0, label="flight")
+        (line,) = ax.plot(t, np.degrees(x[:, idx]), lw=1.0, label="flight")
+        if sel.any():  # Fig. 9's dashed lines: the MPC's eq. (15) rate references (REF_Q, REF_P, REF_R)
+            ax.plot(log.ref_t_s[sel], np.degrees(log.refs[sel, idx - 2]), lw=0.9, ls="--", color=line.get_color(),
+                    label="MPC reference")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
         _mark_events(ax, log, t[0], t[-1])
     axes[-1].set_xlabel("time (s)")
-    axes[0].legend(fontsize=8, title="references not streamed", title_fontsize=7)
+    axes[0].legend(fontsize=8, title=None if sel.any() else "references not in the log", title_fontsize=7)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -13,6 +13,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from tests.procs import REPO, stack
@@ -144,8 +145,10 @@ def test_ground_station_flies_a_failure_mission_and_the_tlog_reads_back_without_
 
     # The tlog reads back with pymavlink's own reader (what mavlogdump.py uses), with no sequence gaps.
     log = mavutil.mavlink_connection(str(tlog))
-    n, last_seq, gaps, types = 0, {}, 0, set()
+    n, last_seq, gaps, types, named = 0, {}, 0, set(), set()
     while (m := log.recv_match()) is not None:
+        if m.get_type() == "NAMED_VALUE_FLOAT":
+            named.add(m.name)
         if m.get_type() == "BAD_DATA":
             pytest.fail("bad data in the tlog")
         key = (m.get_srcSystem(), m.get_srcComponent())
@@ -156,3 +159,10 @@ def test_ground_station_flies_a_failure_mission_and_the_tlog_reads_back_without_
         n += 1
     assert n > 1000 and gaps == 0
     assert {"HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED", "EXTENDED_SYS_STATE", "STATUSTEXT"} <= types
+    # The MPC's eq. (15) references are streamed while it flies, so Fig. 9's dashed lines can be drawn.
+    assert {"REF_VZ", "REF_Q", "REF_P", "REF_R", "MOT1_PWR", "FD_PWR"} <= named
+    from gcs_tools.flightlog import load_flight
+
+    flight = load_flight(tlog)
+    assert flight.refs.shape[0] > 100 and np.all(np.isfinite(flight.refs))
+    assert np.max(np.abs(flight.refs[:, 1:])) <= 0.03 + 1e-6  # Table 4: rate references within +-0.03 rad/s
