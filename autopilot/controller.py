@@ -125,8 +125,8 @@ class HoverController:
         n = x[12:18]
         finite = bool(np.all(np.isfinite(x)))
         sched = self.scheduler.schedule(status, np.where(np.isfinite(n), n, 0.0))
-        point = self.model_at(status, sched.rho)
-        u0 = point.u0
+        family = self._family(status)
+        x0, u0 = family.operating_point(sched.rho)
         if not finite:
             self.counters.bad_measurements += 1
             self.counters.fallback_steps += 1
@@ -134,7 +134,6 @@ class HoverController:
             u = np.clip(u0, 0.0, sched.u_max)
             return ControlOutput(u, sched.u_max, u0, sched.rho, sched.rho_clamped, np.zeros(N_DESIGN_STATES),
                                  False, True, "bad measurement")
-        x0 = point.x0.copy()
         x0[X_DX], x0[X_DY], x0[X_DZ] = self._hold_pos
         x0[X_YAW] = self._hold_yaw
         dx = x - x0
@@ -153,7 +152,7 @@ class HoverController:
                 or self._built_motor != status.motor
                 or abs(model_rho - self._built_rho) > self.config.rho_rebuild_tol
             ):
-                model = point if cfg.adaptive else self.model_at(status, 1.0)
+                model = family.evaluate(model_rho)
                 self.mpc.set_model(model.A, model.B)
                 self._built_rho = model_rho
                 self._built_motor = status.motor

@@ -23,9 +23,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import piqp
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg.lapack import dpotrf as _dpotrf
+from scipy.linalg.lapack import dpotrs as _dpotrs
 
 from evtol.frames import N_DESIGN_STATES, N_INPUTS
+
+#: Cholesky factors kept per condensed H (one per distinct set of free variables; ~115 kB each).
+CHOL_CACHE_SIZE = 32
 
 
 @dataclass(frozen=True)
@@ -124,6 +128,9 @@ class CondensedMpc:
         self._Gref: np.ndarray | None = None
         self._h_changed = True
         self._nvar = N * m
+        # Cholesky factors of H[free, free] keyed by the free mask (bytes), for the current H only:
+        # in steady flight the active set repeats, so most solves skip the factorization.
+        self._chol_cache: dict[bytes, np.ndarray] = {}
 
     @property
     def n_variables(self) -> int:
@@ -150,6 +157,7 @@ class CondensedMpc:
         self._F = WPhi.T @ Psi  # (N m, n): gradient = F dx - Gref ref_rows
         self._Gref = WPhi.T  # (N m, N ns)
         self._h_changed = True
+        self._chol_cache = {}
 
     def gradient(self, dx: np.ndarray, dx_ref: np.ndarray) -> np.ndarray:
         """Linear cost term c (N m,) for deviation dx (n,) and constant reference dx_ref (n,)."""
@@ -238,10 +246,19 @@ class CondensedMpc:
                 rhs = -c[free]
                 if np.any(fixed):
                     rhs = rhs - H[np.ix_(free, fixed)] @ U[fixed]
-                try:
-                    U[free] = _cho_solve_spd(H[np.ix_(free, free)], rhs)
-                except np.linalg.LinAlgError:
+                key = free.tobytes()
+                factor = self._chol_cache.get(key)
+                if factor is None:
+                    factor, info = _dpotrf(H[np.ix_(free, free)], lower=0, clean=0)
+                    if info != 0:
+                        return None
+                    if len(self._chol_cache) >= CHOL_CACHE_SIZE:
+                        del self._chol_cache[next(iter(self._chol_cache))]
+                    self._chol_cache[key] = factor
+                y, info = _dpotrs(factor, rhs, lower=0)
+                if info != 0:
                     return None
+                U[free] = y
             g = H @ U + c
             new_lower = (free & (U < xl - ptol)) | (lower & (g > -gtol))
             new_upper = (free & (U > xu + ptol)) | (upper & (g < gtol))
@@ -264,7 +281,3 @@ class CondensedMpc:
         N, m = self.config.horizon, N_INPUTS
         return MpcSolution(du=np.zeros((N, m)), ok=False, status=status, iterations=iters)
 
-
-def _cho_solve_spd(M: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Solve M y = b for symmetric positive definite M (raises LinAlgError if it is not)."""
-    return cho_solve(cho_factor(M, lower=False, check_finite=False), b, check_finite=False)

@@ -64,12 +64,20 @@ class RhoScheduler:
         self._p = pack_params(airframe)
         self._n_h = airframe.hover_speed_rad_s
         self._p_peak_W = airframe.peak_power_ratio * airframe.hover_power_W
+        self._avail_for: tuple[FailureStatus, np.ndarray] | None = None  # last status and its powers
 
     def available_power_W(self, status: FailureStatus) -> np.ndarray:
-        """Believed available power per motor, W, shape (6,)."""
+        """Believed available power per motor, W, shape (6,) (a fresh array)."""
+        return self._available(status).copy()
+
+    def _available(self, status: FailureStatus) -> np.ndarray:
+        cached = self._avail_for
+        if cached is not None and cached[0] == status:
+            return cached[1]
         p = np.full(N_ROTORS, self._p_peak_W)
         if status.motor is not None:
             p[status.motor - 1] = status.power_fraction * self._af.hover_power_W
+        self._avail_for = (status, p)
         return p
 
     def schedule(self, status: FailureStatus, rotor_speed_rad_s: np.ndarray) -> Schedule:
@@ -86,5 +94,5 @@ class RhoScheduler:
             rho_eq = 1.0 + 3.0 * (1.0 - status.power_fraction)
             if rho > rho_eq:
                 rho, clamped = rho_eq, True
-        u_max = input_limit(np.maximum(n, 0.0), self.available_power_W(status), self._p)
+        u_max = input_limit(np.maximum(n, 0.0), self._available(status), self._p)
         return Schedule(rho=rho, rho_clamped=clamped, u_max=u_max)

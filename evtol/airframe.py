@@ -12,6 +12,7 @@ Frames: body FRD (x forward, y right, z down). Motor numbering is the paper's (F
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -94,7 +95,7 @@ class Airframe:
             )
 
     # ---- derived quantities -------------------------------------------------------------
-    @property
+    @functools.cached_property
     def total_mass_kg(self) -> float:
         """Body plus six rotors, kg."""
         return self.body_mass_kg + N_ROTORS * self.rotor_mass_kg
@@ -129,17 +130,17 @@ class Airframe:
                 J += Jr + self.rotor_mass_kg * (float(r @ r) * np.eye(3) - np.outer(r, r))
         return J
 
-    @property
+    @functools.cached_property
     def hover_speed_rad_s(self) -> float:
         """Healthy hover rotor speed n_h = sqrt(m g / (6 k_T)), rad/s (100.7 for the paper's aircraft)."""
         return math.sqrt(self.total_mass_kg * self.gravity_m_s2 / (N_ROTORS * self.thrust_coefficient_N_s2))
 
-    @property
+    @functools.cached_property
     def hover_input_rad_s2(self) -> float:
         """Hover propeller acceleration input u_h = K n_h^2, rad/s^2 (eq. 12 at equilibrium)."""
         return self.resistant_coefficient_1_rad * self.hover_speed_rad_s**2
 
-    @property
+    @functools.cached_property
     def hover_power_W(self) -> float:
         """Shaft power of one rotor in healthy hover, P_h = I_p K n_h^3, W (eq. 10-11)."""
         return self.rotor_spin_kg_m2 * self.resistant_coefficient_1_rad * self.hover_speed_rad_s**3

@@ -72,8 +72,8 @@ class LPVFamily:
     Ac: np.ndarray = field(repr=False)
     Bc: np.ndarray = field(repr=False)
 
-    def evaluate(self, rho: float) -> LPVPoint:
-        """A(rho), B(rho), x0(rho), u0(rho) by affine interpolation between neighbours (eq. 4)."""
+    def _weight(self, rho: float) -> tuple[float, bool, int, float]:
+        """(rho clamped to the grid, clamped?, left grid index i, weight w of point i + 1)."""
         clamped = False
         if not np.isfinite(rho) or rho < self.rho_grid[0]:
             rho, clamped = float(self.rho_grid[0]), True
@@ -82,8 +82,13 @@ class LPVFamily:
         i = int(np.searchsorted(self.rho_grid, rho, side="right") - 1)
         i = min(max(i, 0), len(self.rho_grid) - 2)
         w = (rho - self.rho_grid[i]) / (self.rho_grid[i + 1] - self.rho_grid[i])
+        return float(rho), clamped, i, w
+
+    def evaluate(self, rho: float) -> LPVPoint:
+        """A(rho), B(rho), x0(rho), u0(rho) by affine interpolation between neighbours (eq. 4)."""
+        rho, clamped, i, w = self._weight(rho)
         return LPVPoint(
-            rho=float(rho),
+            rho=rho,
             clamped=clamped,
             # (1 - w) M_i + w M_{i+1} is eq. (4)'s A_i + (rho - i)(A_{i+1} - A_i) rearranged so that it is
             # bit-exact at both ends (w = 0 and w = 1), including the last grid point rho = 4.
@@ -92,6 +97,12 @@ class LPVFamily:
             x0=(1.0 - w) * self.x0[i] + w * self.x0[i + 1],
             u0=(1.0 - w) * self.u0[i] + w * self.u0[i + 1],
         )
+
+    def operating_point(self, rho: float) -> tuple[np.ndarray, np.ndarray]:
+        """x0(rho) (18,), u0(rho) (6,) alone: the same interpolation as ``evaluate`` without A and B
+        (what a control step needs when it does not re-condense the QP)."""
+        _rho, _clamped, i, w = self._weight(rho)
+        return (1.0 - w) * self.x0[i] + w * self.x0[i + 1], (1.0 - w) * self.u0[i] + w * self.u0[i + 1]
 
 
 def build_family(af: Airframe, motor: int, dt_s: float = 1e-3, rho_grid=RHO_GRID) -> LPVFamily:
