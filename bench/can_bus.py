@@ -3,11 +3,14 @@
     python bench/can_bus.py --json [--steps 5000]
 
 Prints one JSON object:
-- ``codec``: per-frame encode / decode time (us) of each frame type through ``MotorBusCodec``
-  (cached cantools messages, our range check, ``strict=False``), and cantools' own strict encode;
+- ``codec``: per-frame encode / decode time (us) of each frame type through ``MotorBusCodec`` (the
+  fast path compiled from the DBC), the same through the codec's cantools path (what a layout the
+  fast path refuses uses, and what every layout used before the fast path: cached cantools messages,
+  ``scaling=False``, our range check and scaling), and cantools' own strict encode;
 - ``layout_choice``: the FD 12-byte status of the DBC against a classic-CAN 8-byte alternative
   (16-bit step, 1e-3 rad/s, 1 W), codec and transport, plus the bus load each needs on a real bus;
-- ``record``: wire-record pack / unpack time (us);
+- ``record``: wire-record pack / unpack time (us) of one status record, and per record in a batch of
+  six (``pack_records`` / ``parse_records``, what ``send_batch`` / ``recv_batch`` use);
 - ``round_trip``: one lockstep step = 6 commands autopilot -> hub -> plant and 6 statuses back,
   us per step (median, p99, max), with the hub and a plant stand-in in a second process (the real
   deployment) and, for reference, everything in one process. ``per_frame`` uses python-can's
@@ -46,13 +49,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import can  # noqa: E402
 import cantools  # noqa: E402
 
-from evtol.wire.can_tcp import TcpCanBus, TcpCanHub, pack_record, unpack_record  # noqa: E402
+from evtol.wire.can_tcp import (  # noqa: E402
+    TcpCanBus,
+    TcpCanHub,
+    pack_record,
+    pack_records,
+    parse_records,
+    unpack_record,
+)
 from evtol.wire.motor_bus import (  # noqa: E402
     EscCommand,
     EscElectrical,
     EscStatus,
     MotorBusCodec,
     StepCollector,
+    _cantools_path,
     load_database,
 )
 
@@ -102,8 +113,12 @@ def bench_codec(number: int) -> dict:
         msg = codec.encode(f)
         enc = _us(lambda f=f: codec.encode(f), number)
         dec = _us(lambda m=msg: codec.decode(m), number)
+        slow_enc, slow_dec = _cantools_path(codec._by_kind[(type(f), f.esc)])  # the fallback, for comparison
+        cenc = _us(lambda f=f, e=slow_enc: e(f), number)
+        cdec = _us(lambda d=bytes(msg.data), c=slow_dec: c(d), number)
         out[name] = {"bytes": len(msg.data), "encode_us": round(enc, 2), "decode_us": round(dec, 2),
-                     "encode_decode_us": round(enc + dec, 2)}  # fmt: skip
+                     "encode_decode_us": round(enc + dec, 2),
+                     "cantools_path_encode_decode_us": round(cenc + cdec, 2)}  # fmt: skip
     db = load_database()
     sig = {"Step": 1, "RotorSpeed": 100.7, "ShaftPower": 6.2e4, "PowerLimit": 1, "TorqueLimit": 0,
            "OverTemperature": 0, "CommandTimeout": 0}  # fmt: skip
@@ -115,12 +130,17 @@ def bench_codec(number: int) -> dict:
 
 
 def bench_records(number: int) -> dict:
-    msg = MotorBusCodec().encode(EscStatus(esc=1, rotor_speed_rad_s=100.7, power_W=6.2e4, flags=0, step=1))
+    codec = MotorBusCodec()
+    msg = codec.encode(EscStatus(esc=1, rotor_speed_rad_s=100.7, power_W=6.2e4, flags=0, step=1))
     rec = pack_record(msg, now=1.0)
+    six = [codec.encode(EscStatus(esc=i, rotor_speed_rad_s=100.7, power_W=6.2e4, flags=0, step=1)) for i in range(1, 7)]
+    blob = bytearray(pack_records(six, now=1.0))
     return {
         "record_bytes_status": len(rec),
         "pack_us": round(_us(lambda: pack_record(msg, now=1.0), number), 2),
         "unpack_us": round(_us(lambda: unpack_record(rec), number), 2),
+        "batch_of_6_pack_us_per_record": round(_us(lambda: pack_records(six, now=1.0), number) / 6, 2),
+        "batch_of_6_parse_us_per_record": round(_us(lambda: parse_records(blob), number) / 6, 2),
     }
 
 

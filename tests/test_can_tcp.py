@@ -6,6 +6,8 @@ Every test uses an OS-chosen port (port 0), bounds every wait, and closes every 
 from __future__ import annotations
 
 import contextlib
+import inspect
+import math
 import os
 import re
 import selectors
@@ -23,13 +25,18 @@ import pytest
 from evtol.wire.can_tcp import (
     HEADER_SIZE,
     MAGIC,
+    MESSAGE_ARGS,
     HubLocalBus,
     MalformedRecordError,
     TcpCanBus,
     TcpCanHub,
     check_header,
+    new_message,
     pack_record,
+    pack_records,
     parse_channel,
+    parse_record,
+    parse_records,
     split_records,
     unpack_record,
 )
@@ -346,6 +353,177 @@ def test_record_header_checks_reject_each_framing_violation() -> None:
     assert roundtrip.arbitration_id == 0x101 and roundtrip.timestamp == 1.0
     with pytest.raises(MalformedRecordError, match="incomplete"):
         unpack_record(good[:-1])
+
+
+def _record_variants() -> list[can.Message]:
+    """One message of every kind the wire carries: classic, FD (with BRS/ESI), extended, remote, error."""
+    return [
+        frame(0x101, bytes(range(8))),
+        frame(0x000, b""),
+        frame(0x7FF, b"\x01\x02\x03"),
+        frame(0x201, bytes(range(12)), fd=True),
+        can.Message(
+            arbitration_id=0x1FFFFFFF,
+            data=bytes(64),
+            is_extended_id=True,
+            is_fd=True,
+            bitrate_switch=True,
+            error_state_indicator=True,
+            timestamp=12.5,
+        ),  # fmt: skip
+        can.Message(arbitration_id=0x123, is_remote_frame=True, dlc=6, is_extended_id=False),
+        can.Message(arbitration_id=0x0, is_error_frame=True, data=b"\x04", is_extended_id=False),
+        can.Message(arbitration_id=0x18FF00, data=b"\xff" * 5, is_extended_id=True, timestamp=-1.0),
+    ]
+
+
+def test_new_message_is_can_message_called_positionally_and_equals_the_keyword_form() -> None:
+    assert new_message is can.Message  # python-can 4.x: no adapter
+    assert tuple(inspect.signature(can.Message).parameters) == MESSAGE_ARGS
+    a = new_message(3.5, 0x1AB, False, False, False, "ch", 12, bytearray(12), True, True, True, False, False)
+    b = can.Message(timestamp=3.5, arbitration_id=0x1AB, is_extended_id=False, channel="ch", dlc=12,
+                    data=bytes(12), is_fd=True, is_rx=True, bitrate_switch=True)  # fmt: skip
+    assert a.equals(b) and a.is_rx and a.channel == "ch"
+
+
+def test_new_message_falls_back_to_keywords_if_python_can_reorders_its_constructor(monkeypatch) -> None:
+    import evtol.wire.can_tcp as can_tcp
+
+    def reordered(obj):
+        params = [inspect.Parameter(n, inspect.Parameter.POSITIONAL_OR_KEYWORD) for n in reversed(MESSAGE_ARGS)]
+        return inspect.Signature(params)
+
+    monkeypatch.setattr(can_tcp.inspect, "signature", reordered)
+    adapter = can_tcp._positional_message_constructor()
+    assert adapter is not can.Message
+    m = adapter(1.0, 0x10, True, False, False, None, 2, b"\x01\x02", False, True, False, False, False)
+    assert m.equals(can.Message(timestamp=1.0, arbitration_id=0x10, data=b"\x01\x02"))
+
+
+def _outcome(fn, *args) -> object:
+    """fn's size result, or the text of the MalformedRecordError it raised."""
+    try:
+        return fn(*args)
+    except MalformedRecordError as exc:
+        return f"error: {exc}"
+
+
+def test_fast_header_checks_accept_exactly_what_check_header_accepts() -> None:
+    """Every flags byte x every length byte; ids at and past the limit; non-finite timestamps."""
+    import struct
+
+    header = struct.Struct("<2sBBId")
+    pad = bytes(64)
+    cases = [(flags, n, 0, 1.0) for flags in range(256) for n in range(256)]
+    cases += [(flags, n, arb, ts) for flags in range(0x40) for n in (0, 8, 12)
+              for arb, ts in ((0x7FF, 1.0), (0x800, 1.0), (0x1FFFFFFF, 0.0), (0x20000000, 0.0), (5, math.inf),
+                              (5, -math.inf), (5, math.nan))]  # fmt: skip
+    accepted = 0
+    for flags, n, arb, ts in cases:
+        rec = header.pack(MAGIC, flags, n, arb, ts) + pad
+        want = _outcome(check_header, rec)
+        assert _outcome(lambda r: parse_record(r)[0], rec) == want, (flags, n, arb, ts)
+        if isinstance(want, int):
+            rec = rec[:want]  # exactly one record
+        _recs, used, error = split_records(rec)
+        _msgs, used2, error2 = parse_records(rec)
+        if isinstance(want, int):
+            accepted += 1
+            assert used == used2 == want and error is None and error2 is None
+        else:
+            assert used == used2 == 0 and f"error: {error}" == f"error: {error2}" == want
+    assert accepted > 400  # a real share of the cases is valid
+    with pytest.raises(MalformedRecordError, match="bad magic"):
+        parse_record(header.pack(b"\xca\x02", 0, 0, 0, 0.0))
+
+
+def test_pack_records_and_parse_records_match_the_one_record_functions() -> None:
+    msgs = _record_variants()
+    blob = pack_records(msgs, now=7.0)
+    assert blob == b"".join(pack_record(m, now=7.0) for m in msgs)
+    for buf in (blob, bytearray(blob), memoryview(blob)):
+        got, used, error = parse_records(buf, channel="x")
+        assert used == len(blob) and error is None and len(got) == len(msgs)
+        pos = 0
+        for m, g in zip(msgs, got, strict=True):
+            one = unpack_record(blob, pos, channel="x")
+            pos += len(pack_record(m, now=7.0))
+            for attr in (
+                "timestamp",
+                "arbitration_id",
+                "is_extended_id",
+                "is_remote_frame",
+                "is_error_frame",
+                "channel",
+                "dlc",
+                "data",
+                "is_fd",
+                "is_rx",
+                "bitrate_switch",
+                "error_state_indicator",
+            ):
+                assert getattr(g, attr) == getattr(one, attr), attr  # fmt: skip
+            assert type(g.data) is bytearray and g.is_rx
+            assert g.equals(m, timestamp_delta=None, check_channel=False, check_direction=False)
+            assert g.timestamp == (m.timestamp or 7.0)
+    # an incomplete last record is left for later; a bad one after good ones is reported after them
+    got, used, error = parse_records(blob[:-1])
+    assert len(got) == len(msgs) - 1 and used == len(blob) - len(pack_record(msgs[-1], now=7.0)) and error is None
+    bad = bytearray(pack_record(msgs[0], now=7.0))
+    bad[2] = 0x40
+    got, used, error = parse_records(pack_record(msgs[0], now=7.0) + bytes(bad))
+    assert len(got) == 1 and used == HEADER_SIZE + 8 and "unknown flag bits" in str(error)
+    with pytest.raises(ValueError, match="not a valid FD length"):
+        pack_records([msgs[0], can.Message(arbitration_id=1, data=bytes(9), is_fd=True, is_extended_id=False)])
+    assert pack_records([]) == b""
+
+
+def test_pack_record_does_not_keep_a_reference_to_the_message_data() -> None:
+    m = frame(0x101, bytes(8))
+    rec = pack_record(m, now=1.0)
+    m.data[0] = 0xFF
+    assert rec[HEADER_SIZE] == 0 and isinstance(rec, bytes)
+    got = unpack_record(rec)
+    got.data[1] = 0xEE  # a received message owns its data
+    assert rec[HEADER_SIZE + 1] == 0
+
+
+def test_client_recv_batch_delivers_good_records_before_a_malformed_one_then_fails() -> None:
+    with socket.socket() as listener:
+        listener.bind(("127.0.0.1", 0))
+        listener.listen(1)
+        bus = TcpCanBus(channel=f"127.0.0.1:{listener.getsockname()[1]}")
+        try:
+            listener.settimeout(WAIT_S)
+            peer, _ = listener.accept()
+            with peer:
+                good = [pack_record(frame(0x100 + k, bytes([k])), now=1.0) for k in range(3)]
+                peer.sendall(b"".join(good) + b"\x00" * 32)
+                got: list[can.Message] = []
+                deadline = time.monotonic() + WAIT_S
+                while len(got) < 3 and time.monotonic() < deadline:
+                    got += bus.recv_batch(0.05)
+                assert [m.arbitration_id for m in got] == [0x100, 0x101, 0x102]
+                assert bus.stats.frames_received == 3
+                with pytest.raises(can.CanOperationError, match="malformed"):
+                    bus.recv_batch(WAIT_S)
+                assert not bus.connected
+        finally:
+            bus.shutdown()
+
+
+def test_hub_local_endpoint_gets_each_client_frame_parsed_once_with_the_hub_channel(hub: TcpCanHub) -> None:
+    msgs = _record_variants()
+    with client(hub) as a:
+        a.send_batch(msgs)
+        got: list[can.Message] = []
+        deadline = time.monotonic() + WAIT_S
+        while len(got) < len(msgs) and time.monotonic() < deadline:
+            got += hub.local_bus().recv_batch(0.05)
+    assert len(got) == len(msgs)
+    for m, g in zip(msgs, got, strict=True):
+        assert g.equals(m, timestamp_delta=None, check_channel=False, check_direction=False)
+        assert g.channel == hub.channel and g.is_rx and type(g.data) is bytearray
 
 
 # ---- bad input ----------------------------------------------------------------------------------

@@ -356,3 +356,290 @@ def test_codec_reports_wire_resolution_from_the_dbc(codec: MotorBusCodec) -> Non
     assert codec.resolution(EscElectrical, "temperature_C") == 0.01
     with pytest.raises(KeyError):
         codec.resolution(EscStatus, "flags")
+
+
+# ---- the compiled fast path against cantools --------------------------------------------------------
+_FLAG_SIGNALS = ("PowerLimit", "TorqueLimit", "OverTemperature", "CommandTimeout")
+_SUFFIX = {EscCommand: "Command", EscStatus: "Status", EscElectrical: "Electrical"}
+
+
+def _dbc_text() -> str:
+    from importlib import resources
+
+    return resources.files("evtol.wire").joinpath("motor_bus.dbc").read_text(encoding="utf-8")
+
+
+def _variant_db(*edits: tuple[str, str]):
+    """The shipped DBC with text replacements (each must match exactly once), loaded strictly."""
+    import cantools
+
+    text = _dbc_text()
+    for old, new in edits:
+        assert text.count(old) == 1, old
+        text = text.replace(old, new)
+    return cantools.database.load_string(text, database_format="dbc", strict=True)
+
+
+def _in_message(text_of_message: str, old: str, new: str) -> tuple[str, str]:
+    """An edit of one signal line inside one message block (BO_ line + its SG_ lines)."""
+    return text_of_message, text_of_message.replace(old, new)
+
+
+def _message_block(name: str) -> str:
+    text = _dbc_text()
+    start = text.index(f" {name}: ")
+    start = text.rindex("BO_ ", 0, start)
+    return text[start : text.index("\n\n", start)]
+
+
+def _signals_of(frame) -> dict[str, float | int]:
+    """The scaled signal values cantools takes for ``frame`` (same mapping as the codec's)."""
+    if isinstance(frame, EscCommand):
+        return {"Step": frame.step % STEP_MODULUS, "PropAccelCmd": frame.u_rad_s2, "Armed": int(frame.armed)}
+    if isinstance(frame, EscStatus):
+        out = {"Step": frame.step % STEP_MODULUS, "RotorSpeed": frame.rotor_speed_rad_s, "ShaftPower": frame.power_W}
+        out.update({name: frame.flags >> j & 1 for j, name in enumerate(_FLAG_SIGNALS)})
+        return out
+    return {"Step": frame.step % STEP_MODULUS, "BusVoltage": frame.voltage_V, "Current": frame.current_A,
+            "MotorTemperature": frame.temperature_C}  # fmt: skip
+
+
+def _frame_of(kind: type, esc: int, decoded: dict) -> object:
+    """The frame a codec must return for cantools' scaled decoding ``decoded``."""
+    if kind is EscCommand:
+        return EscCommand(esc, float(decoded["PropAccelCmd"]), decoded["Step"], decoded["Armed"] == 1)
+    if kind is EscStatus:
+        flags = sum(decoded[name] << j for j, name in enumerate(_FLAG_SIGNALS))
+        return EscStatus(esc, float(decoded["RotorSpeed"]), float(decoded["ShaftPower"]), flags, decoded["Step"])
+    return EscElectrical(esc, float(decoded["BusVoltage"]), float(decoded["Current"]),
+                         float(decoded["MotorTemperature"]), decoded["Step"])  # fmt: skip
+
+
+def _random_values(codec: MotorBusCodec, kind: type, name: str, rng: np.random.Generator, n: int) -> list[float]:
+    """Uniform values, both range ends, zero, negatives, and exact rounding halves (k + 1/2) * scale."""
+    lo, hi = codec.signal_range(kind, name)
+    res = codec.resolution(kind, name)
+    halves = [(int(k) + 0.5) * res for k in rng.integers(round(lo / res), round(hi / res), n)]
+    halves = [x for x in halves if lo <= x <= hi]
+    edges = [lo, hi, lo + res / 2, hi - res / 2, 0.0, -0.0, res / 2, -res / 2]
+    return [x for x in edges if lo <= x <= hi] + halves + [float(x) for x in rng.uniform(lo, hi, n)]
+
+
+def _random_frames(codec: MotorBusCodec, kind: type, esc: int, rng: np.random.Generator, n: int) -> list:
+    steps = [0, STEP_MODULUS - 1, STEP_MODULUS, 2**40 + 3, *(int(s) for s in rng.integers(0, 2**34, n))]
+    names = [f for f, _s in [("u_rad_s2", 0), ("rotor_speed_rad_s", 0), ("power_W", 0), ("voltage_V", 0),
+                             ("current_A", 0), ("temperature_C", 0)] if _has_field(kind, f)]  # fmt: skip
+    columns = [_random_values(codec, kind, f, rng, n) for f in names]
+    count = max(len(c) for c in columns)
+    frames = []
+    for i in range(count):
+        vals = [c[i % len(c)] for c in columns]
+        step = steps[i % len(steps)]
+        if kind is EscCommand:
+            frames.append(EscCommand(esc, vals[0], step, armed=bool(i % 2)))
+        elif kind is EscStatus:
+            frames.append(EscStatus(esc, vals[0], vals[1], i % 16, step))
+        else:
+            frames.append(EscElectrical(esc, vals[0], vals[1], vals[2], step))
+    return frames
+
+
+def _has_field(kind: type, name: str) -> bool:
+    return name in {f.name for f in dataclasses.fields(kind)}
+
+
+def _assert_codec_matches_cantools(codec: MotorBusCodec, db, rng: np.random.Generator, n: int) -> int:
+    """Every kind, every ESC: bytes == cantools' strict scaled encoding; decode == cantools' decode and
+    round-trips; returns how many exact rounding halves were encoded."""
+    exact_halves = 0
+    for kind in KINDS:
+        for esc in range(1, N_ESC + 1):
+            dbc = db.get_message_by_name(f"ESC{esc}_{_SUFFIX[kind]}")
+            for frame in _random_frames(codec, kind, esc, rng, n):
+                msg = codec.encode(frame)
+                ref = dbc.encode(_signals_of(frame), strict=True)
+                assert bytes(msg.data) == ref, (frame, bytes(msg.data).hex(), ref.hex())
+                assert (msg.arbitration_id, msg.dlc, msg.is_fd, msg.bitrate_switch) == (dbc.frame_id, dbc.length,
+                                                                                        True, True)  # fmt: skip
+                assert type(msg.data) is bytearray and not msg.is_extended_id and msg.timestamp == 0.0
+                back = codec.decode(msg)
+                assert back == _frame_of(kind, esc, dbc.decode(ref, decode_choices=False))
+                for fname, sname, *_ in codec._by_kind[(kind, esc)].scaled:  # this ESC's own layout
+                    x, sig = getattr(frame, fname), dbc.get_signal_by_name(sname)
+                    slack = 8 * math.ulp(max(abs(x), 1.0))  # x = raw * scale + offset rounds once or twice
+                    assert abs(getattr(back, fname) - x) <= sig.scale / 2 + slack
+                    exact_halves += ((x - sig.offset) / sig.scale) % 1 == 0.5
+                assert (back.esc, back.step) == (esc, frame.step % STEP_MODULUS)
+                assert type(back) is kind and all(type(getattr(back, f)) is type(getattr(frame, f))
+                                                  for f in ("esc", "step"))  # fmt: skip
+    return exact_halves
+
+
+def test_shipped_dbc_gets_a_fast_path_for_every_layout(codec: MotorBusCodec) -> None:
+    assert codec.fallbacks == {}
+    for kind in KINDS:
+        for esc in range(1, N_ESC + 1):
+            src = codec.fast_path_source(kind, esc)
+            assert "def encode(frame):" in src and "def decode(data):" in src
+
+
+def test_fast_path_bytes_equal_cantools_strict_encoding_for_every_kind_and_esc(codec: MotorBusCodec) -> None:
+    exact_halves = _assert_codec_matches_cantools(codec, load_database(), np.random.default_rng(20240611), 60)
+    assert exact_halves > 50  # round-half-to-even really was exercised
+
+
+def test_fast_path_decode_of_random_payloads_agrees_with_cantools_and_counts_each(codec: MotorBusCodec) -> None:
+    """Random bytes (unused bits set too): the codec returns cantools' values when they are in range, else
+    None counted as undecodable."""
+    db = load_database()
+    rng = np.random.default_rng(99)
+    expected_undecodable = 0
+    for fid in codec.frame_ids():
+        dbc = db.get_message_by_frame_id(fid)
+        kind = next(k for k in KINDS if dbc.name.endswith(_SUFFIX[k]))
+        esc = int(dbc.name[3])
+        for _ in range(150):
+            data = rng.integers(0, 256, dbc.length, dtype=np.uint8).tobytes()
+            msg = can.Message(arbitration_id=fid, data=data, is_extended_id=False, is_fd=True)
+            ref = dbc.decode(data, decode_choices=False)
+            in_range = all(s.minimum <= ref[s.name] <= s.maximum for s in dbc.signals if s.length > 1)
+            got = codec.decode(msg)
+            if in_range:
+                assert got == _frame_of(kind, esc, ref)
+            else:
+                assert got is None
+                expected_undecodable += 1
+    assert codec.stats.undecodable == expected_undecodable > 0
+    assert codec.stats.decoded + codec.stats.undecodable == 150 * len(codec.frame_ids())
+
+
+def test_decode_ignores_bits_no_signal_uses_as_cantools_does(codec: MotorBusCodec) -> None:
+    clean = codec.encode(EscStatus(esc=2, rotor_speed_rad_s=-12.5, power_W=-3.25, flags=0b0101, step=77))
+    data = bytearray(clean.data)
+    data[10] |= 0xF0  # bits 84..95 are reserved
+    data[11] = 0xFF
+    msg = can.Message(arbitration_id=0x202, data=data, is_extended_id=False, is_fd=True)
+    assert codec.decode(msg) == codec.decode(clean) == EscStatus(2, -12.5, -3.2, 0b0101, 77)
+    cmd = bytearray(codec.encode(EscCommand(esc=1, u_rad_s2=-0.5, step=3, armed=False)).data)
+    cmd[7] |= 0xFE  # bits 57..63
+    back = codec.decode(can.Message(arbitration_id=0x101, data=cmd, is_extended_id=False, is_fd=True))
+    assert back == EscCommand(esc=1, u_rad_s2=-0.5, step=3, armed=False)
+
+
+def test_encode_names_the_field_for_nan_and_out_of_range_values(codec: MotorBusCodec) -> None:
+    cases = [
+        (EscCommand(esc=1, u_rad_s2=1.0, step=0), "u_rad_s2"),
+        (EscStatus(esc=2, rotor_speed_rad_s=1.0, power_W=1.0, flags=0, step=0), "power_W"),
+        (EscElectrical(esc=3, voltage_V=1.0, current_A=1.0, temperature_C=1.0, step=0), "temperature_C"),
+    ]
+    for frame, name in cases:
+        for bad in (float("nan"), float("inf"), 1e12, -1e12):
+            object.__setattr__(frame, name, bad)  # frames refuse these; a corrupted one must not be sent
+            with pytest.raises(ValueError, match=rf"{type(frame).__name__}\.{name} = .* outside the wire range"):
+                codec.encode(frame)
+    lo, hi = codec.signal_range(EscStatus, "rotor_speed_rad_s")
+    for x in (math.nextafter(lo, -math.inf), math.nextafter(hi, math.inf)):
+        with pytest.raises(ValueError, match="rotor_speed_rad_s"):
+            codec.encode(EscStatus(esc=1, rotor_speed_rad_s=x, power_W=0.0, flags=0, step=0))
+    for x in (lo, hi):  # the ends themselves are on the wire
+        assert codec.decode(codec.encode(EscStatus(esc=1, rotor_speed_rad_s=x, power_W=0.0, flags=0, step=0)))
+
+
+def test_a_big_endian_signal_gets_no_fast_path_and_still_encodes_exactly_like_cantools() -> None:
+    block = _message_block("ESC3_Status")
+    db = _variant_db(_in_message(block, " SG_ RotorSpeed : 32|24@1-", " SG_ RotorSpeed : 39|24@0-"))
+    assert db.get_message_by_name("ESC3_Status").get_signal_by_name("RotorSpeed").byte_order == "big_endian"
+    codec = MotorBusCodec(db)
+    assert list(codec.fallbacks) == [0x203] and "big-endian" in codec.fallbacks[0x203]
+    with pytest.raises(KeyError, match="no fast path"):
+        codec.fast_path_source(EscStatus, 3)
+    _assert_codec_matches_cantools(codec, db, np.random.default_rng(3), 15)
+    # the layouts really differ: the shipped codec's bytes would be wrong for this DBC
+    frame = EscStatus(esc=3, rotor_speed_rad_s=100.7, power_W=1.0, flags=0, step=1)
+    assert bytes(MotorBusCodec().encode(frame).data) != bytes(codec.encode(frame).data)
+
+
+def test_a_float_signal_is_refused_at_load_with_a_clear_message() -> None:
+    block = _message_block("ESC3_Status")
+    moved = block.replace(" SG_ ShaftPower : 56|24@1-", " SG_ ShaftPower : 56|32@1-")
+    for j, name in enumerate(_FLAG_SIGNALS):
+        moved = moved.replace(f" SG_ {name} : {80 + j}|1@1+", f" SG_ {name} : {88 + j}|1@1+")
+    float_power = _variant_db(
+        (block, moved), ('BA_DEF_  "BusType"', 'SIG_VALTYPE_ 515 ShaftPower : 1;\nBA_DEF_  "BusType"')
+    )
+    assert float_power.get_message_by_name("ESC3_Status").get_signal_by_name("ShaftPower").is_float
+    with pytest.raises(RuntimeError, match="ESC3_Status.ShaftPower needs an integer layout"):
+        MotorBusCodec(float_power)
+    float_step = _variant_db(('BA_DEF_  "BusType"', 'SIG_VALTYPE_ 257 Step : 1;\nBA_DEF_  "BusType"'))
+    with pytest.raises(RuntimeError, match="ESC1_Command.Step must be an unscaled unsigned 32-bit integer"):
+        MotorBusCodec(float_step)
+
+
+def test_a_multiplexed_or_unknown_signal_gets_no_fast_path() -> None:
+    block = _message_block("ESC2_Electrical")
+    extra = block + '\n SG_ Spare : 96|8@1+ (1,0) [0|255] "" Autopilot'
+    extra = extra.replace("BO_ 530 ESC2_Electrical: 12 ESC2", "BO_ 530 ESC2_Electrical: 16 ESC2")
+    codec = MotorBusCodec(_variant_db((block, extra)))
+    assert list(codec.fallbacks) == [0x212] and "Spare" in codec.fallbacks[0x212]
+    mux = block.replace(" SG_ MotorTemperature : 80|16@1-", " SG_ Mode M : 88|8@1+ (1,0) [0|255] \"\" Autopilot\n"
+                        " SG_ MotorTemperature m0 : 64|16@1-")  # fmt: skip
+    mux = mux.replace(" SG_ Current : 56|24@1-", " SG_ Current : 40|24@1-").replace(
+        " SG_ BusVoltage : 32|24@1+", " SG_ BusVoltage : 32|8@1+"
+    )
+    try:
+        mux_db = _variant_db((block, mux))
+    except Exception as exc:  # noqa: BLE001 - a layout cantools itself refuses is fine too
+        pytest.skip(f"cantools refused the multiplexed variant: {exc}")
+    assert mux_db.get_message_by_name("ESC2_Electrical").is_multiplexed()
+    codec = MotorBusCodec(mux_db)
+    assert 0x212 in codec.fallbacks
+
+
+def test_offsets_integer_scales_and_scattered_flag_bits_take_the_fast_path_and_match_cantools() -> None:
+    status = _message_block("ESC2_Status")
+    scattered = status
+    for j, name in enumerate(_FLAG_SIGNALS):  # flags in reverse bit order, one of them in the last byte
+        scattered = scattered.replace(f" SG_ {name} : {80 + j}|1@1+", f" SG_ {name} : {(83 - j) if j else 95}|1@1+")
+    electrical = _message_block("ESC2_Electrical")
+    shifted = electrical.replace(' SG_ MotorTemperature : 80|16@1- (0.01,0) [-100|300]',
+                                 ' SG_ MotorTemperature : 80|16@1- (0.01,100) [-100|300]')  # fmt: skip
+    shifted = shifted.replace(
+        " SG_ BusVoltage : 32|24@1+ (0.001,0) [0|1500]", " SG_ BusVoltage : 32|24@1+ (2,-10) [0|1500]"
+    )
+    command = _message_block("ESC5_Command")
+    moved = command.replace(" SG_ Armed : 56|1@1+", " SG_ Armed : 63|1@1+")
+    db = _variant_db((status, scattered), (electrical, shifted), (command, moved))
+    codec = MotorBusCodec(db)
+    assert codec.fallbacks == {}
+    assert "_value_of[" in codec.fast_path_source(EscStatus, 2) and "- 100.0" in codec.fast_path_source(
+        EscElectrical, 2
+    )
+    _assert_codec_matches_cantools(codec, db, np.random.default_rng(8), 20)
+
+
+def test_a_range_the_raw_bits_cannot_hold_gets_no_fast_path() -> None:
+    electrical = _message_block("ESC1_Electrical")
+    too_wide = electrical.replace(' SG_ MotorTemperature : 80|16@1- (0.01,0) [-100|300]',
+                                  ' SG_ MotorTemperature : 80|16@1- (0.01,-50) [-100|300]')  # fmt: skip
+    codec = MotorBusCodec(_variant_db((electrical, too_wide)))
+    assert list(codec.fallbacks) == [0x211] and "does not fit" in codec.fallbacks[0x211]
+
+
+def test_decode_counts_are_the_same_on_the_cantools_path() -> None:
+    """A codec whose status layouts all use cantools counts random traffic exactly like the fast one."""
+    edits = []
+    for esc in range(1, N_ESC + 1):
+        block = _message_block(f"ESC{esc}_Status")
+        edits.append(_in_message(block, " SG_ RotorSpeed : 32|24@1-", " SG_ RotorSpeed : 39|24@0-"))
+    slow = MotorBusCodec(_variant_db(*edits))
+    assert len(slow.fallbacks) == N_ESC
+    fast = MotorBusCodec()
+    rng = np.random.default_rng(1234)
+    for _ in range(1500):
+        arb = int(rng.choice([0x101, 0x106, 0x213, 0x7FF]))
+        length = int(rng.choice([8, 12, 16]))
+        data = rng.integers(0, 256, size=length, dtype=np.uint8).tobytes()
+        msg = can.Message(arbitration_id=arb, data=data, is_extended_id=bool(rng.random() < 0.05), is_fd=True)
+        assert fast.decode(msg) == slow.decode(msg)
+    assert dataclasses.asdict(fast.stats) == dataclasses.asdict(slow.stats)
+    assert fast.stats.decoded > 0 and fast.stats.undecodable > 0 and fast.stats.wrong_length > 0

@@ -33,6 +33,7 @@ passes. Sends are non-blocking; a participant whose unsent backlog exceeds
 from __future__ import annotations
 
 import collections
+import inspect
 import ipaddress
 import math
 import selectors
@@ -40,7 +41,7 @@ import socket
 import struct
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, Final
 
@@ -110,20 +111,52 @@ def parse_channel(channel: Any) -> tuple[str, int]:
 
 
 # ---- records --------------------------------------------------------------------------------------
-def pack_record(msg: can.Message, now: float | None = None) -> bytes:
-    """One wire record for ``msg``. Raises ValueError for a message no CAN bus could carry.
+# can.Message's constructor arguments in python-can 4.x order. Passed by keyword they cost 2.5-6x as
+# much as passed by position (measured: 0.9-2.2 us against 0.36 us per frame), so ``new_message`` is
+# can.Message itself when its signature has exactly this order, else an adapter passing them by name.
+MESSAGE_ARGS: Final = (
+    "timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "dlc", "data",
+    "is_fd", "is_rx", "bitrate_switch", "error_state_indicator", "check",
+)  # fmt: skip
 
-    ``now``: timestamp to use when ``msg.timestamp`` is 0 (default: time.time()).
-    """
-    flags = 0
-    n = len(msg.data) if msg.data is not None else 0
-    data = bytes(msg.data) if n else b""
+
+def _positional_message_constructor() -> Callable[..., can.Message]:
+    try:
+        params = tuple(inspect.signature(can.Message).parameters)
+    except (TypeError, ValueError):
+        params = ()
+    if params == MESSAGE_ARGS:
+        return can.Message
+
+    def by_keyword(*args: Any) -> can.Message:
+        return can.Message(**dict(zip(MESSAGE_ARGS, args, strict=True)))
+
+    return by_keyword
+
+
+new_message: Final[Callable[..., can.Message]] = _positional_message_constructor()
+"""``new_message(timestamp, arbitration_id, is_extended_id, is_remote_frame, is_error_frame, channel,
+dlc, data, is_fd, is_rx, bitrate_switch, error_state_indicator, check) -> can.Message`` (all 13)."""
+
+
+def _pack(msg: can.Message, now: float | None) -> tuple[bytes, bytes | bytearray]:
+    """(16-byte header, data bytes) of ``msg``'s record; ValueError for a frame no CAN bus could carry."""
+    data = msg.data
+    n = len(data) if data is not None else 0
+    if not n:
+        data = b""
+    elif type(data) is not bytearray and type(data) is not bytes:
+        data = bytes(data)
+    arb = msg.arbitration_id
     if msg.is_extended_id:
-        flags |= F_EXTENDED
-        if not 0 <= msg.arbitration_id <= 0x1FFFFFFF:
-            raise ValueError(f"extended arbitration id {msg.arbitration_id:#x} out of range")
-    elif not 0 <= msg.arbitration_id <= 0x7FF:
-        raise ValueError(f"standard arbitration id {msg.arbitration_id:#x} > 0x7FF")
+        flags = F_EXTENDED
+        if not 0 <= arb <= 0x1FFFFFFF:
+            raise ValueError(f"extended arbitration id {arb:#x} out of range")
+    else:
+        flags = 0
+        if not 0 <= arb <= 0x7FF:
+            raise ValueError(f"standard arbitration id {arb:#x} > 0x7FF")
+    remote = msg.is_remote_frame
     if msg.is_fd:
         flags |= F_FD
         if msg.bitrate_switch:
@@ -132,11 +165,11 @@ def pack_record(msg: can.Message, now: float | None = None) -> bytes:
             flags |= F_ESI
         if n not in FD_LENGTHS:
             raise ValueError(f"CAN FD payload of {n} bytes is not a valid FD length")
-        if msg.is_remote_frame:
+        if remote:
             raise ValueError("CAN FD has no remote frames")
     elif n > 8:
         raise ValueError(f"classic CAN payload of {n} bytes > 8 (set is_fd=True for CAN FD)")
-    if msg.is_remote_frame:
+    if remote:
         flags |= F_REMOTE
         n, data = msg.dlc, b""
         if not 0 <= n <= 8:
@@ -148,7 +181,30 @@ def pack_record(msg: can.Message, now: float | None = None) -> bytes:
         ts = time.time() if now is None else now
     if not math.isfinite(ts):
         raise ValueError(f"non-finite timestamp {ts!r}")
-    return HEADER.pack(MAGIC, flags, n, msg.arbitration_id, ts) + data
+    return HEADER.pack(MAGIC, flags, n, arb, ts), data
+
+
+def pack_record(msg: can.Message, now: float | None = None) -> bytes:
+    """One wire record for ``msg``. Raises ValueError for a message no CAN bus could carry.
+
+    ``now``: timestamp to use when ``msg.timestamp`` is 0 (default: time.time()).
+    """
+    head, data = _pack(msg, now)
+    return head + data
+
+
+def pack_records(msgs: Iterable[can.Message], now: float | None = None) -> bytes:
+    """The records of ``msgs``, concatenated in order (one copy of each payload).
+
+    Raises ValueError for the first message no CAN bus could carry (nothing is returned then).
+    ``now``: timestamp for messages whose ``timestamp`` is 0 (default: one time.time() for all).
+    """
+    if now is None:
+        now = time.time()
+    parts: list[bytes | bytearray] = []
+    for m in msgs:
+        parts += _pack(m, now)
+    return b"".join(parts)
 
 
 def check_header(buf: bytes | bytearray | memoryview, offset: int = 0) -> int:
@@ -171,11 +227,50 @@ def _record_size(magic: bytes, flags: int, n: int, arb: int, ts: float) -> int:
             raise MalformedRecordError("BRS/ESI flag on a classic frame")
         if n > 8:
             raise MalformedRecordError(f"classic length {n} > 8")
-    if arb > (0x1FFFFFFF if flags & F_EXTENDED else 0x7FF):
+    if arb > _max_id(flags):
         raise MalformedRecordError(f"arbitration id {arb:#x} out of range")
     if not math.isfinite(ts):
         raise MalformedRecordError("non-finite timestamp")
     return HEADER_SIZE + (0 if flags & F_REMOTE else n)
+
+
+def _max_id(flags: int) -> int:
+    return 0x1FFFFFFF if flags & F_EXTENDED else 0x7FF
+
+
+# The same header read as (magic u16, flags | length << 8 as u16, id, timestamp), and every valid
+# (flags, length) pair -> (record size, max id, dlc, extended, remote, error, fd, brs, esi). The
+# table is filled by ``_record_size`` itself (the one statement of the rules), so the fast checks
+# below accept exactly what ``check_header`` accepts; on a rejection, ``check_header`` says why.
+_HEADER_U16: Final = struct.Struct("<HHId")
+_MAGIC_U16: Final = int.from_bytes(MAGIC, "little")
+_RecordKind = tuple[int, int, int, bool, bool, bool, bool, bool, bool]
+
+
+def _record_kinds() -> dict[int, _RecordKind]:
+    kinds: dict[int, _RecordKind] = {}
+    for flags in range(_F_KNOWN + 1):  # any other bit is invalid
+        for n in sorted(FD_LENGTHS):  # it holds 0..8 too: no other length is valid (tested exhaustively)
+            try:
+                size = _record_size(MAGIC, flags, n, 0, 0.0)
+            except MalformedRecordError:
+                continue
+            kinds[flags | n << 8] = (size, _max_id(flags), n, bool(flags & F_EXTENDED), bool(flags & F_REMOTE),
+                                     bool(flags & F_ERROR), bool(flags & F_FD), bool(flags & F_BRS),
+                                     bool(flags & F_ESI))  # fmt: skip
+    return kinds
+
+
+_RECORD_KINDS: Final = _record_kinds()
+
+
+def _header_error(buf: bytes | bytearray | memoryview, offset: int) -> MalformedRecordError:
+    """The error ``check_header`` raises for the (rejected) header at ``offset``."""
+    try:
+        check_header(buf, offset)
+    except MalformedRecordError as exc:
+        return exc
+    return MalformedRecordError("header rejected")  # unreachable: the table and check_header agree
 
 
 def unpack_record(buf: bytes | bytearray | memoryview, offset: int = 0, channel: Any = None) -> can.Message:
@@ -193,27 +288,40 @@ def parse_record(
 
     ``buf`` must hold at least HEADER_SIZE bytes from ``offset``. Raises MalformedRecordError.
     """
-    magic, flags, n, arb, ts = HEADER.unpack_from(buf, offset)
-    size = _record_size(magic, flags, n, arb, ts)
+    magic, fl_n, arb, ts = _HEADER_U16.unpack_from(buf, offset)
+    kind = _RECORD_KINDS.get(fl_n) if magic == _MAGIC_U16 else None
+    if kind is None or arb > kind[1] or ts - ts != 0.0:  # ts - ts is NaN for inf and NaN
+        raise _header_error(buf, offset)
+    size, _max, dlc, ext, remote, err, fd, brs, esi = kind
     if len(buf) - offset < size:
         return size, None
-    remote = bool(flags & F_REMOTE)
-    msg = can.Message(
-        timestamp=ts,
-        arbitration_id=arb,
-        is_extended_id=bool(flags & F_EXTENDED),
-        is_remote_frame=remote,
-        is_error_frame=bool(flags & F_ERROR),
-        channel=channel,
-        dlc=n,
-        data=b"" if remote else bytes(buf[offset + HEADER_SIZE : offset + size]),
-        is_fd=bool(flags & F_FD),
-        is_rx=True,
-        bitrate_switch=bool(flags & F_BRS),
-        error_state_indicator=bool(flags & F_ESI),
-        check=False,
-    )
-    return size, msg
+    data = buf[offset + HEADER_SIZE : offset + size]  # a bytearray slice is kept by can.Message as is
+    return size, new_message(ts, arb, ext, remote, err, channel, dlc, data, fd, True, brs, esi, False)
+
+
+def parse_records(
+    buf: bytes | bytearray | memoryview, channel: Any = None
+) -> tuple[list[can.Message], int, MalformedRecordError | None]:
+    """Every complete record at the start of ``buf`` as can.Message: (messages, bytes used, error).
+
+    Like ``split_records``: scanning stops at the first incomplete record or at the first bad
+    header, returned as ``error`` (the messages before it are good and returned).
+    """
+    out: list[can.Message] = []
+    pos, end = 0, len(buf)
+    unpack, kinds, magic_ok = _HEADER_U16.unpack_from, _RECORD_KINDS, _MAGIC_U16
+    while end - pos >= HEADER_SIZE:
+        magic, fl_n, arb, ts = unpack(buf, pos)
+        kind = kinds.get(fl_n) if magic == magic_ok else None
+        if kind is None or arb > kind[1] or ts - ts != 0.0:
+            return out, pos, _header_error(buf, pos)
+        size, _max, dlc, ext, remote, err, fd, brs, esi = kind
+        if end - pos < size:
+            break
+        out.append(new_message(ts, arb, ext, remote, err, channel, dlc, buf[pos + HEADER_SIZE : pos + size], fd, True,
+                               brs, esi, False))  # fmt: skip
+        pos += size
+    return out, pos, None
 
 
 def split_records(buf: bytes | bytearray) -> tuple[list[bytes], int, MalformedRecordError | None]:
@@ -224,11 +332,13 @@ def split_records(buf: bytes | bytearray) -> tuple[list[bytes], int, MalformedRe
     """
     out: list[bytes] = []
     pos, end = 0, len(buf)
+    unpack, kinds, magic_ok = _HEADER_U16.unpack_from, _RECORD_KINDS, _MAGIC_U16
     while end - pos >= HEADER_SIZE:
-        try:
-            size = check_header(buf, pos)
-        except MalformedRecordError as exc:
-            return out, pos, exc
+        magic, fl_n, arb, ts = unpack(buf, pos)
+        kind = kinds.get(fl_n) if magic == magic_ok else None
+        if kind is None or arb > kind[1] or ts - ts != 0.0:
+            return out, pos, _header_error(buf, pos)
+        size = kind[0]
         if end - pos < size:
             break
         out.append(bytes(buf[pos : pos + size]))
@@ -296,7 +406,7 @@ class TcpCanHub:
         self.stats = HubStats()
         self.last_drop_reason: str | None = None  # why the hub last dropped a participant
         self._clients: dict[int, _Client] = {}
-        self._local: collections.deque[bytes] = collections.deque()
+        self._local: collections.deque[can.Message] = collections.deque()  # parsed once, on arrival
         self._local_bus: HubLocalBus | None = None
         self._dirty: set[int] = set()
         self._sel = selectors.DefaultSelector()
@@ -388,10 +498,9 @@ class TcpCanHub:
 
     def send_local_many(self, msgs: Iterable[can.Message]) -> None:
         """Send several frames from the local participant with one write per client."""
-        now = time.time()
-        recs = [pack_record(m, now) for m in msgs]
-        if recs:
-            self._send_local_blob(b"".join(recs), len(recs))
+        msgs = msgs if isinstance(msgs, list | tuple) else list(msgs)
+        if msgs:
+            self._send_local_blob(pack_records(msgs), len(msgs))
 
     def _send_local_blob(self, blob: bytes, n_frames: int) -> None:
         if self._closed:
@@ -405,21 +514,19 @@ class TcpCanHub:
 
     def recv_local(self, timeout_s: float | None = 0.0) -> can.Message | None:
         """Next frame for the local participant, polling the hub up to ``timeout_s`` (None: forever)."""
-        rec = self._recv_local_record(timeout_s)
-        return None if rec is None else unpack_record(rec, 0, channel=self._channel)
+        return self._recv_local_message(timeout_s)
 
     def recv_local_batch(self, timeout_s: float | None = 0.0) -> list[can.Message]:
         """Every frame queued for the local participant, polling up to ``timeout_s`` for the first."""
-        rec = self._recv_local_record(timeout_s)
-        if rec is None:
+        first = self._recv_local_message(timeout_s)
+        if first is None:
             return []
-        q, ch = self._local, self._channel
-        recs = [rec]
-        while q:
-            recs.append(q.popleft())
-        return [parse_record(r, 0, ch)[1] for r in recs]  # type: ignore[misc]
+        q = self._local
+        out = [first, *q]
+        q.clear()
+        return out
 
-    def _recv_local_record(self, timeout_s: float | None) -> bytes | None:
+    def _recv_local_message(self, timeout_s: float | None) -> can.Message | None:
         if self._local:
             return self._local.popleft()
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
@@ -484,22 +591,24 @@ class TcpCanHub:
             self.stats.clients_closed += 1
             self._drop(c, "closed by peer" + (" inside a record" if c.inbuf else ""))
             return 0
-        c.inbuf += data
-        records, used, error = split_records(c.inbuf)
+        buf = c.inbuf
+        buf += data
+        msgs, used, error = parse_records(buf, self._channel)  # validates each header once
         if used:
-            del c.inbuf[:used]
-        if records:
-            self._route(records, c)
+            blob = bytes(buf[:used])
+            del buf[:used]
+            self._route(msgs, blob, c)
         if error is not None:  # the good records before it were delivered; the sender goes
             self.stats.malformed_records += 1
             self.stats.clients_dropped_malformed += 1
             self._drop(c, f"malformed record: {error}")
-        return len(records)
+        return len(msgs)
 
-    def _route(self, records: list[bytes], sender: _Client) -> None:
-        k = len(records)
+    def _route(self, msgs: list[can.Message], blob: bytes, sender: _Client) -> None:
+        """Queue ``blob`` (the records of ``msgs``) for every TCP participant but the sender, and
+        ``msgs`` for the local one."""
+        k = len(msgs)
         self.stats.frames_received += k
-        blob = b"".join(records)
         sender_fd = sender.sock.fileno()
         for fd, c in self._clients.items():
             if fd != sender_fd:
@@ -507,7 +616,7 @@ class TcpCanHub:
                 self._dirty.add(fd)
                 self.stats.frames_delivered += k
         q = self._local
-        q.extend(records)
+        q.extend(msgs)
         self.stats.frames_delivered += k
         over = len(q) - self.local_queue_len
         if over > 0:
@@ -684,10 +793,18 @@ class TcpCanBus(can.BusABC):
         self.stats.frames_received += 1
         return msg
 
-    def _pop_all(self) -> list[can.Message]:
-        out = []
-        while (msg := self._pop_record()) is not None:
-            out.append(msg)
+    def _pop_all(self, fail: bool = True) -> list[can.Message]:
+        """Every complete record buffered now, parsed in one pass. A malformed record after good ones
+        stays buffered (the good ones are returned); with nothing before it, it fails the bus."""
+        buf = self._in
+        if len(buf) < HEADER_SIZE:
+            return []
+        out, used, error = parse_records(buf, self._channel)
+        if used:
+            del buf[:used]
+            self.stats.frames_received += len(out)
+        if error is not None and not out and fail:
+            self._fail(f"malformed record from the hub: {error}")
         return out
 
     def recv_batch(self, timeout: float | None = None) -> list[can.Message]:
@@ -701,7 +818,7 @@ class TcpCanBus(can.BusABC):
             first, _ = self._recv_internal(timeout)
             if first is None:
                 return []
-            out = [first, *self._pop_all()]
+            out = [first, *self._pop_all(fail=False)]  # a malformed record after ``first``: next call
         if self._filters:
             out = [m for m in out if self._matches_filters(m)]
         return out
@@ -743,13 +860,13 @@ class TcpCanBus(can.BusABC):
 
     def send_batch(self, msgs: Iterable[can.Message], timeout: float | None = None) -> None:
         """Send several frames with one write (fast path; same order as ``msgs``)."""
-        now = time.time()
+        msgs = msgs if isinstance(msgs, list | tuple) else list(msgs)
         try:
-            recs = [pack_record(m, now) for m in msgs]
+            blob = pack_records(msgs)
         except ValueError as exc:
             raise can.CanOperationError(f"cannot send batch: {exc}") from None
-        if recs:
-            self._write(b"".join(recs), len(recs), timeout)
+        if msgs:
+            self._write(blob, len(msgs), timeout)
 
     def _write(self, blob: bytes, n_frames: int, timeout: float | None) -> None:
         deadline = None if timeout is None else time.monotonic() + timeout
