@@ -71,6 +71,7 @@ class EscReport:
 class AutopilotCounters:
     steps: int = 0
     stale_steps_skipped: int = 0
+    repeated_steps: int = 0  # a step published again (plant resend): its commands re-sent, cores not re-run
     connects: int = 0
     link_losses: int = 0
     can_frames_rejected: int = 0
@@ -144,7 +145,7 @@ class Autopilot:
         self.load_fraction = 0.0  # controller wall time per step / step period (an EMA)
         self._relay: dict[int, Callable[[int], None]] = {}
         self._lost_since: float | None = None
-        self._sel: selectors.BaseSelector | None = None
+        self._sel: tuple[selectors.BaseSelector, selectors.BaseSelector] | None = None  # (HIL, CAN)
         self._last_poll_wall = 0.0
         self._gcs_clock = 0.0
         self._gcs_sim_ref = 0.0
@@ -193,7 +194,8 @@ class Autopilot:
         self.hil = None
         self.can = None
         if self._sel is not None:
-            self._sel.close()
+            for sel in self._sel:
+                sel.close()
             self._sel = None
         if self._lost_since is None:
             self._lost_since = time.monotonic()
@@ -213,12 +215,19 @@ class Autopilot:
 
     # ---- the loop -------------------------------------------------------------------------------
     def _wait(self, timeout_s: float) -> None:
-        """Block until the HIL or the CAN socket is readable (or timeout_s)."""
+        """Block until the link that the next step still lacks is readable (or timeout_s).
+
+        The plant sends a step's ESC statuses before its HIL messages, so the HIL socket becoming
+        readable means the whole step is in: waiting on it alone wakes this process once per step
+        instead of once per link (each wake-up costs a context switch with cold caches). When an
+        ODOMETRY is already here and its statuses are not, the wait is on the CAN socket. A COMMAND_ACK
+        or anything else on the HIL link wakes the HIL wait too; timeout_s bounds both.
+        """
         if self._sel is None:
-            self._sel = selectors.DefaultSelector()
-            self._sel.register(self.hil.fileno(), selectors.EVENT_READ)
-            self._sel.register(self.can.fileno(), selectors.EVENT_READ)
-        self._sel.select(timeout_s)
+            self._sel = (selectors.DefaultSelector(), selectors.DefaultSelector())
+            self._sel[0].register(self.hil.fileno(), selectors.EVENT_READ)
+            self._sel[1].register(self.can.fileno(), selectors.EVENT_READ)
+        self._sel[1 if self._odom else 0].select(timeout_s)
 
     def _ingest(self) -> None:
         assert self.hil is not None and self.can is not None
@@ -274,6 +283,13 @@ class Autopilot:
 
     def _control(self, k: int, odom, statuses: dict[int, EscStatus]) -> None:
         t0 = time.perf_counter()
+        if k == self.counters.last_step:
+            # The plant published step k again (its resend after RESEND_AFTER_S without our commands,
+            # e.g. while this process was busy): answer with the same commands. Stepping the flight
+            # cores twice for one step would advance their clocks and break lockstep determinism.
+            self.counters.repeated_steps += 1
+            self._send(k, self._u_prev)
+            return
         if k * DT_US * 1e-6 < self.now_s:
             self._restart()
         n = np.array([statuses[i].rotor_speed_rad_s for i in range(1, 7)])

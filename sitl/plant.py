@@ -192,7 +192,7 @@ class PlantProcess:
 
     # ---- one step -------------------------------------------------------------------------------
     def publish(self) -> None:
-        """Sensors and ESC telemetry for the current step k."""
+        """ESC telemetry, then the HIL sensor messages, for the current step k."""
         pl = self.plant
         k = pl.k
         s = pl.s
@@ -204,11 +204,6 @@ class PlantProcess:
         if k % HEARTBEAT_EVERY == 0:
             msgs.append(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GENERIC, mavlink.MAV_AUTOPILOT_INVALID,
                                                           0, 0, mavlink.MAV_STATE_ACTIVE, 3))
-        if self.link is not None:
-            try:
-                self.link.send(*msgs)
-            except hil.LinkClosedError as exc:
-                self._drop_link(str(exc))
         n_now = s[13:19]
         noise = pl.config.esc_speed_noise_rad_s
         if noise > 0:
@@ -222,7 +217,14 @@ class PlantProcess:
                 p_w = float(telem.power_W[i])
                 frames.append(self.codec.encode(EscElectrical(
                     i + 1, BUS_VOLTAGE_V, p_w / BUS_VOLTAGE_V, 25.0 + 15.0 * max(p_w, 0.0) / self._ph, k)))
+        # ESC statuses first, HIL last: the autopilot waits on its HIL socket, so it wakes once per step
+        # with the whole step already in (see autopilot.app.Autopilot._wait).
         self.bus.send_batch(frames)
+        if self.link is not None:
+            try:
+                self.link.send(*msgs)
+            except hil.LinkClosedError as exc:
+                self._drop_link(str(exc))
 
     def collect(self, deadline: float | None) -> np.ndarray | None:
         """The six commands of step k; None if the deadline passed or the link dropped first.

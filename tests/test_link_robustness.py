@@ -122,3 +122,53 @@ def test_autopilot_counts_garbage_from_the_plant_side_and_keeps_commanding(tmp_p
                 link.close()
             hub.close()
             server.close()
+
+
+def test_autopilot_answers_a_republished_step_with_the_same_commands(tmp_path):
+    """The plant publishes a step again when its commands do not come in time (RESEND_AFTER_S): the
+    autopilot must answer with the commands it already sent, not run its flight cores a second time for
+    one step (that would advance the MPC plan and filters and break lockstep determinism)."""
+    af = load_airframe()
+    codec = MotorBusCodec()
+    s = hover_state(af)
+    s[11] = np.radians(-0.02)  # a small pitch rate: the MPC plan moves from step to step, unsaturated
+    log = tmp_path / "ap.log"
+    with stack() as st:
+        server = hil.MavServer("127.0.0.1", st.hil_port)
+        hub = TcpCanHub("127.0.0.1", st.can_port)
+        bus = hub.local_bus()
+        link = None
+        try:
+            ap = st.autopilot("--reconnect-timeout", "5", log=log)
+            deadline = time.monotonic() + 60
+            while link is None and time.monotonic() < deadline:
+                link = server.accept(0.1, hil.PLANT_SYSID, hil.PLANT_COMPID)
+            assert link is not None and hub.wait_for_clients(1, 30)
+
+            def publish_and_collect(k: int) -> np.ndarray:
+                bus.send_batch([codec.encode(EscStatus(i, float(s[12 + i]), af.hover_power_W, 0, k))
+                                for i in range(1, 7)])
+                link.send(*hil.sensor_messages(k * 1000, s, np.array([0.0, 0.0, -af.gravity_m_s2])))
+                got: dict[int, float] = {}
+                end = time.monotonic() + 30
+                while len(got) < 6 and time.monotonic() < end:
+                    for f in bus.recv_batch(0.05):
+                        d = codec.decode(f)
+                        if isinstance(d, EscCommand) and d.step == k:
+                            got[d.esc] = d.u_rad_s2
+                    link.poll(0.0)
+                assert len(got) == 6, log.read_text()[-2000:]
+                return np.array([got[i] for i in range(1, 7)])
+
+            first = [publish_and_collect(k) for k in range(6)]
+            again = publish_and_collect(5)
+            following = publish_and_collect(6)
+            assert np.array_equal(again, first[5])
+            assert not np.array_equal(first[4], first[5])  # the commands do move: the check can fail
+            assert np.all(np.isfinite(following))
+            assert ap.poll() is None
+        finally:
+            if link is not None:
+                link.close()
+            hub.close()
+            server.close()
