@@ -59,6 +59,15 @@ is not disturbed by noise.
 
 Several latched motors: ``FailureStatus`` holds one motor, so the one with the smallest r_hat (the
 larger loss) is published; the others stay latched, reported in ``estimates`` and ``events``.
+
+Implementation: the per-step arithmetic (eq. 14's healthy input, the deficits and filters, the eq. 12
+window, the suspect and clear debounces, the estimator) runs in one numba kernel (``_detector_step``)
+over preallocated state arrays, so a step costs a few microseconds instead of some sixty small numpy
+calls. Python keeps what is rare or unbounded: input validation, the step counter (any int), the
+probe clock, events, counters and the published status. The kernel reproduces the numpy formulation
+operation by operation (same evaluation order, numpy's max/clip semantics for equal values, the ring
+summed in row order as numpy's axis-0 sum does), so results are bit-identical to it; the test suite
+keeps that numpy formulation as its reference and compares the two on random telemetry.
 """
 
 from __future__ import annotations
@@ -69,6 +78,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit, types
 
 from autopilot.scheduler import HEALTHY, FailureStatus
 from evtol.airframe import N_ROTORS, Airframe
@@ -261,6 +271,218 @@ class DetectorCounters:
     max_gated_speed_deficit_rad_s2: float = 0.0
 
 
+# ---- compiled per-step core ------------------------------------------------------------------
+# The kernel's state lives in a few preallocated arrays (rotor i in column i):
+#   G (_G_ROWS,) float: parameters (written when the config changes) and the four max_* counters;
+#   S (_S_ROWS,) int: speed-ring position and fill, "previous sample valid", debounce steps;
+#   F (_F_ROWS, 6) float and I (_I_ROWS, 6) int: per-rotor state; ring (W, 6): eq. (12) increments.
+_G_DT, _G_IP, _G_K, _G_PH, _G_PPEAK, _G_UCAP = 0, 1, 2, 3, 4, 5
+_G_PWR_TOL, _G_SPD_TOL, _G_R_MAX, _G_EST_TOL, _G_ALPHA, _G_EV_STEP, _G_PUB_STEP = 6, 7, 8, 9, 10, 11, 12
+_G_MAX_PWR, _G_MAX_SPD, _G_MAX_GATED_PWR, _G_MAX_GATED_SPD = 13, 14, 15, 16
+_G_ROWS = 17
+_S_RING_POS, _S_RING_COUNT, _S_HAS_PREV, _S_DEBOUNCE = 0, 1, 2, 3
+_S_ROWS = 4
+_F_R_F, _F_D_F, _F_R_HAT, _F_R_BASIS, _F_R_EVENT, _F_SUSPECT_R_SUM, _F_PREV_N, _F_PREV_U_EXP = range(8)
+_F_ROWS = 8
+_I_SUSPECT, _I_SUSPECT_PWR, _I_LATCHED, _I_RAISE, _I_EVENT = range(5)
+_I_ROWS = 5
+# Per-rotor event codes the kernel leaves in I[_I_EVENT] (at most one per rotor and step).
+_EV_NONE, _EV_LOST, _EV_ESTIMATE, _EV_RESTORED = 0, 1, 2, 3
+# Bits of the kernel's return value.
+_R_BAD = 1  # non-finite input: nothing was changed
+_R_CHANGED = 2  # a latch, a clear or a published-basis move: publish again
+_R_EVENTS = 4  # I[_I_EVENT] holds at least one event
+_R_MAX = 8  # a max_* counter in G moved
+_R_LATCHED = 16  # at least one motor is latched after the step
+
+# Compiled once, at import (explicit signature, cached on disk): never inside a 1 ms step. The inputs are
+# typed as any float64 vector (read-only, strided or unaligned included), so whatever array telemetry
+# comes in (after np.asarray(..., dtype=float)) matches without a copy or a new compile.
+_ANY_F64_VECTOR = types.Array(types.float64, 1, "A", readonly=True, aligned=False)
+_KERNEL_SIG = types.int64(_ANY_F64_VECTOR, _ANY_F64_VECTOR, _ANY_F64_VECTOR, types.float64[::1], types.int64[::1],
+                          types.float64[:, ::1], types.int64[:, ::1], types.float64[:, ::1], types.boolean)
+
+
+@njit(cache=True)
+def _track(i, deficit, deficit_f, r_meas, N, a, est_tol, G, F, I, ring):  # noqa: E741
+    """Estimator of latched motor i (set membership, module docstring); returns (event code, changed):
+    changed when the motor was cleared or its published basis moved by FD_PUB_HYST.
+
+    A step counts as saturated when both the step's power deficit and its low-passed value exceed
+    FD_EST_TOL: the sample alone would pick steps with negative noise when the motor is asked just
+    what it has (and bias the estimate low); the filter alone lags behind a restore.
+    """
+    if deficit_f > est_tol and deficit > est_tol:  # delivers less than asked: its power is r P_h
+        r = F[_F_R_HAT, i] + a * (r_meas - F[_F_R_HAT, i])
+        r = 0.0 if 0.0 > r else r  # min(max(r, 0.0), 1.0) with Python's semantics
+        r = 1.0 if 1.0 < r else r
+        F[_F_R_HAT, i] = r
+        I[_I_RAISE, i] = 0
+    elif F[_F_R_F, i] > F[_F_R_HAT, i] + est_tol:  # delivered more than a failed motor could
+        I[_I_RAISE, i] += 1
+    else:
+        I[_I_RAISE, i] = 0
+    if I[_I_RAISE, i] >= N:
+        # Proof of more power than believed (a motor at r delivers at most r P_h whatever it is asked):
+        # clear it. If it is still limited at a new level, the next saturation re-detects it there.
+        I[_I_LATCHED, i] = 0
+        F[_F_R_HAT, i] = 1.0
+        F[_F_R_BASIS, i] = 1.0
+        F[_F_R_EVENT, i] = 1.0
+        I[_I_RAISE, i] = 0
+        I[_I_SUSPECT, i] = 0
+        F[_F_SUSPECT_R_SUM, i] = 0.0
+        for k in range(ring.shape[0]):  # the window holds the failed period's deficit: forget it
+            ring[k, i] = 0.0
+        return _EV_RESTORED, True
+    ev = _EV_NONE
+    if abs(F[_F_R_HAT, i] - F[_F_R_EVENT, i]) >= G[_G_EV_STEP]:
+        F[_F_R_EVENT, i] = F[_F_R_HAT, i]
+        ev = _EV_ESTIMATE
+    if abs(F[_F_R_HAT, i] - F[_F_R_BASIS, i]) >= G[_G_PUB_STEP]:
+        F[_F_R_BASIS, i] = F[_F_R_HAT, i]
+        return ev, True
+    return ev, False
+
+
+@njit(_KERNEL_SIG, cache=True)
+def _detector_step(n, P, u_cmd, G, S, F, I, ring, gap):  # noqa: E741 (I: the int state, as documented above)
+    """One detector step over the state arrays (layout above); returns the _R_* bits.
+
+    n, P, u_cmd (6,): reported speed rad/s, shaft power W, previous command rad/s^2. ``gap``: the step
+    counter did not follow the previous one, so the speed window restarts first. Every operation
+    mirrors the numpy formulation in order (see the module docstring), with numpy's results for
+    equal operands (the comments say which numpy call a line stands for).
+    """
+    for i in range(6):
+        if not (math.isfinite(n[i]) and math.isfinite(P[i]) and math.isfinite(u_cmd[i])):
+            return _R_BAD
+    W = ring.shape[0]
+    if gap:  # _restart_speed_window
+        for k in range(W):
+            for i in range(6):
+                ring[k, i] = 0.0
+        S[_S_RING_POS] = 0
+        S[_S_RING_COUNT] = 0
+        S[_S_HAS_PREV] = 0
+    dt = G[_G_DT]
+    Ip = G[_G_IP]
+    K = G[_G_K]
+    Ph = G[_G_PH]
+    P_peak = G[_G_PPEAK]
+    u_cap = G[_G_UCAP]
+    a = G[_G_ALPHA]
+    est_tol = G[_G_EST_TOL]
+    N = S[_S_DEBOUNCE]
+    has_prev = S[_S_HAS_PREV] != 0
+    deficit = np.empty(6)
+    r_meas = np.empty(6)
+    speed_def = np.zeros(6)
+    for i in range(6):
+        x = n[i]
+        x = x if x > 0.0 else 0.0  # n_pos = np.maximum(n, 0.0) (0.0, not -0.0, for n = -0.0)
+        # healthy_input, eq. (14) with the peak power: clip(u, 0, u_max_h(n))
+        power_lim = P_peak / (Ip * (x if x > 1e-9 else 1e-9))  # np.maximum(n_pos, 1e-9)
+        u_max = u_cap if x * Ip * u_cap <= P_peak else power_lim
+        ue = u_cmd[i]
+        ue = 0.0 if ue < 0.0 else (u_max if ue > u_max else ue)  # np.clip
+        deficit[i] = (Ip * ue * x - P[i]) / Ph  # power deficit, x P_h
+        r_meas[i] = P[i] / Ph
+        F[_F_R_F, i] += a * (r_meas[i] - F[_F_R_F, i])
+        F[_F_D_F, i] += a * (deficit[i] - F[_F_D_F, i])
+        if has_prev:  # eq. (12) one-step prediction from the previous sample
+            pn = F[_F_PREV_N, i]
+            pred = pn + dt * ((-K) * (pn * pn) + F[_F_PREV_U_EXP, i])
+            pred = pred if pred > 0.0 else 0.0  # np.maximum(..., 0.0)
+            ring[S[_S_RING_POS], i] = x - pred
+        F[_F_PREV_N, i] = x
+        F[_F_PREV_U_EXP, i] = ue
+    if has_prev:
+        S[_S_RING_POS] = (S[_S_RING_POS] + 1) % W
+        S[_S_RING_COUNT] = min(S[_S_RING_COUNT] + 1, W)
+        for i in range(6):
+            acc = ring[0, i]  # row by row, as numpy's ring.sum(axis=0)
+            for k in range(1, W):
+                acc += ring[k, i]
+            speed_def[i] = -acc / (W * dt)
+    S[_S_HAS_PREV] = 1
+
+    out = 0
+    # Margins over the motors not latched (np.max propagates NaN, and max(old, nan) keeps old).
+    m = np.full(4, -np.inf)  # over the free motors: power, speed; over the free and gated ones: power, speed
+    seen = np.zeros(4, dtype=np.bool_)
+    nan = np.zeros(4, dtype=np.bool_)
+    for i in range(6):
+        if I[_I_LATCHED, i] != 0:
+            continue
+        gated = r_meas[i] < G[_G_R_MAX]
+        for j in range(4):
+            if j >= 2 and not gated:
+                break
+            v = deficit[i] if j % 2 == 0 else speed_def[i]
+            seen[j] = True
+            if math.isnan(v):
+                nan[j] = True
+            elif v > m[j]:
+                m[j] = v
+    for j in range(4):
+        if seen[j] and not nan[j] and m[j] > G[_G_MAX_PWR + j]:
+            G[_G_MAX_PWR + j] = m[j]
+            out |= _R_MAX
+
+    any_latched = False
+    for i in range(6):
+        I[_I_EVENT, i] = _EV_NONE
+        if I[_I_LATCHED, i] != 0:
+            ev, chg = _track(i, deficit[i], F[_F_D_F, i], r_meas[i], N, a, est_tol, G, F, I, ring)
+            if chg:
+                out |= _R_CHANGED
+            if ev != _EV_NONE:
+                I[_I_EVENT, i] = ev
+                out |= _R_EVENTS
+            any_latched |= I[_I_LATCHED, i] != 0
+            continue
+        pwr_ev = deficit[i] > G[_G_PWR_TOL]
+        spd_ev = speed_def[i] > G[_G_SPD_TOL]
+        if (pwr_ev or spd_ev) and r_meas[i] < G[_G_R_MAX]:
+            I[_I_SUSPECT, i] += 1
+            F[_F_SUSPECT_R_SUM, i] += r_meas[i]
+            I[_I_SUSPECT_PWR, i] = 1 if pwr_ev else 0
+        else:
+            I[_I_SUSPECT, i] = 0
+            F[_F_SUSPECT_R_SUM, i] = 0.0
+        if I[_I_SUSPECT, i] >= N:
+            r = F[_F_SUSPECT_R_SUM, i] / I[_I_SUSPECT, i]
+            r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)  # np.clip
+            I[_I_LATCHED, i] = 1
+            F[_F_R_HAT, i] = r
+            F[_F_R_BASIS, i] = r
+            F[_F_R_EVENT, i] = r
+            F[_F_R_F, i] = r  # the filter still remembers the healthy power: restart it at the estimate
+            I[_I_RAISE, i] = 0
+            I[_I_SUSPECT, i] = 0
+            F[_F_SUSPECT_R_SUM, i] = 0.0
+            I[_I_EVENT, i] = _EV_LOST
+            out |= _R_CHANGED | _R_EVENTS
+            any_latched = True
+    if any_latched:
+        out |= _R_LATCHED
+    return out
+
+
+def _warm_up() -> None:
+    """One kernel call on scratch state, at import: numba matches plain (writable, contiguous) input arrays
+    to the kernel's signature on their first call, about 0.3 ms that should not land in a 1 ms step."""
+    v = np.zeros(N_ROTORS)
+    S = np.zeros(_S_ROWS, dtype=np.int64)
+    S[_S_DEBOUNCE] = 1
+    _detector_step(v, v, v, np.ones(_G_ROWS), S, np.zeros((_F_ROWS, N_ROTORS)),
+                   np.zeros((_I_ROWS, N_ROTORS), dtype=np.int64), np.zeros((1, N_ROTORS)), False)
+
+
+_warm_up()
+
+
 class FaultDetector:
     """ESC-telemetry fault detector (see the module docstring). Implements ``StatusSource``."""
 
@@ -276,6 +498,10 @@ class FaultDetector:
         self._u_cap = airframe.torque_cap_input_rad_s2
         self.events: list[DetectionEvent] = []
         self.counters = DetectorCounters()
+        self._G = np.zeros(_G_ROWS)
+        self._S = np.zeros(_S_ROWS, dtype=np.int64)
+        self._margins: tuple = ()  # the max_* counters as last copied to or from G (never equal at first)
+        self._set_params()
         self.reset()
 
     @property
@@ -291,31 +517,49 @@ class FaultDetector:
             raise TypeError(f"config must be a DetectorConfig, got {type(config).__name__}")
         resize = config.speed_window_steps != self._config.speed_window_steps
         self._config = config
+        self._set_params()
         if resize:
             self._ring = np.zeros((config.speed_window_steps, N_ROTORS))
             self._restart_speed_window()
 
+    def _set_params(self) -> None:
+        """The kernel's parameters from the config and the airframe copy (G rows, S debounce)."""
+        c = self._config
+        G = self._G
+        G[_G_DT] = c.dt_s
+        G[_G_IP] = self._Ip
+        G[_G_K] = self._K
+        G[_G_PH] = self._Ph
+        G[_G_PPEAK] = self._P_peak
+        G[_G_UCAP] = self._u_cap
+        G[_G_PWR_TOL] = c.power_tol
+        G[_G_SPD_TOL] = c.speed_tol_rad_s2
+        G[_G_R_MAX] = c.max_fraction
+        G[_G_EST_TOL] = c.estimate_tol
+        G[_G_ALPHA] = c.dt_s / (c.estimate_tau_ms * 1e-3)
+        G[_G_EV_STEP] = EVENT_ESTIMATE_STEP
+        G[_G_PUB_STEP] = max(c.publish_step, 1e-12)
+        self._S[_S_DEBOUNCE] = c.debounce_steps
+        self._probe_period = max(1, int(round(c.probe_period_s / c.dt_s)))
+        self._probe_pulse = max(1, int(round(c.probe_ms * 1e-3 / c.dt_s)))
+
     # ---- state ---------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget everything: all motors healthy (events and counters are kept)."""
-        c = self.config
-        W = c.speed_window_steps
-        self._suspect = np.zeros(N_ROTORS, dtype=int)
-        self._suspect_r_sum = np.zeros(N_ROTORS)
-        self._suspect_pwr = np.zeros(N_ROTORS, dtype=bool)
+        W = self.config.speed_window_steps
+        F = np.zeros((_F_ROWS, N_ROTORS))
+        F[_F_R_F] = 1.0
+        F[_F_R_HAT] = 1.0
+        F[_F_R_BASIS] = 1.0
+        F[_F_R_EVENT] = 1.0
+        self._F = F
+        self._I = np.zeros((_I_ROWS, N_ROTORS), dtype=np.int64)
         self._ring = np.zeros((W, N_ROTORS))
-        self._ring_pos = 0
-        self._ring_count = 0
-        self._prev_n: np.ndarray | None = None
-        self._prev_u_exp: np.ndarray | None = None
+        self._S[_S_RING_POS] = 0
+        self._S[_S_RING_COUNT] = 0
+        self._S[_S_HAS_PREV] = 0
         self._last_step: int | None = None
-        self._r_f = np.ones(N_ROTORS)
-        self._d_f = np.zeros(N_ROTORS)
-        self._latched = np.zeros(N_ROTORS, dtype=bool)
-        self._r_hat = np.ones(N_ROTORS)
-        self._r_basis = np.ones(N_ROTORS)
-        self._r_event = np.ones(N_ROTORS)
-        self._raise = np.zeros(N_ROTORS, dtype=int)
+        self._any_latched = False
         self._probe_step0: int | None = None  # step of the latch that started the probe clock
         self._probing = False
         self._status = HEALTHY
@@ -331,12 +575,13 @@ class FaultDetector:
         the ground (e.g. NAMED_VALUE FD_PWR), while ``status`` is what the controller is given."""
         if self._status.motor is None:
             return HEALTHY
-        return FailureStatus(self._status.motor, float(self._r_hat[self._status.motor - 1]))
+        return FailureStatus(self._status.motor, float(self._F[_F_R_HAT, self._status.motor - 1]))
 
     @property
     def estimates(self) -> dict[int, float]:
         """Latched motors (1..6) -> estimated remaining fraction r_hat of hover power."""
-        return {i + 1: float(self._r_hat[i]) for i in range(N_ROTORS) if self._latched[i]}
+        latched, r_hat = self._I[_I_LATCHED].tolist(), self._F[_F_R_HAT].tolist()
+        return {i + 1: r_hat[i] for i in range(N_ROTORS) if latched[i]}
 
     @property
     def first_detection(self) -> DetectionEvent | None:
@@ -351,10 +596,10 @@ class FaultDetector:
         window (a difference across a gap would be meaningless).
         """
         self.counters.updates += 1
-        c = self.config
+        c = self._config
         if not c.enabled:  # FD_EN = 0: healthy, and a later FD_EN = 1 starts from scratch
             status = self._publish(HEALTHY)
-            if self._last_step is not None or np.any(self._latched):
+            if self._last_step is not None or self._any_latched:
                 self.reset()
             return status
         if telemetry is None:
@@ -368,107 +613,85 @@ class FaultDetector:
         except (AttributeError, TypeError, ValueError):
             self.counters.bad_telemetry += 1
             return self._status
-        if (n.shape != (N_ROTORS,) or P.shape != (N_ROTORS,) or u.shape != (N_ROTORS,)
-                or not (np.all(np.isfinite(n)) and np.all(np.isfinite(P)) and np.all(np.isfinite(u)))):
+        if n.shape != (N_ROTORS,) or P.shape != (N_ROTORS,) or u.shape != (N_ROTORS,):
             self.counters.bad_telemetry += 1
             return self._status
-        if self._last_step is not None and step != self._last_step + 1:
-            self.counters.step_gaps += 1
-            self._restart_speed_window()
-        self._last_step = step
+        # The finite check is the kernel's first act (it returns _R_BAD before changing anything).
         self._step(float(t_s), step, n, P, u)
         return self._status
 
     # ---- core ----------------------------------------------------------------------------
     def _restart_speed_window(self) -> None:
         self._ring[:] = 0.0
-        self._ring_pos = 0
-        self._ring_count = 0
-        self._prev_n = None
-        self._prev_u_exp = None
+        self._S[_S_RING_POS] = 0
+        self._S[_S_RING_COUNT] = 0
+        self._S[_S_HAS_PREV] = 0
 
     def healthy_input(self, u_cmd: np.ndarray, n: np.ndarray) -> np.ndarray:
-        """u_exp (6,) rad/s^2: what a healthy ESC applies for commands u_cmd at speeds n (eq. 14, r = peak)."""
+        """u_exp (6,) rad/s^2: what a healthy ESC applies for commands u_cmd at speeds n (eq. 14, r = peak).
+
+        The numpy form of what the kernel computes on every step (kept for callers and tests)."""
         n_pos = np.maximum(n, 0.0)
         power_lim = self._P_peak / (self._Ip * np.maximum(n_pos, 1e-9))
         u_max = np.where(n_pos * self._Ip * self._u_cap <= self._P_peak, self._u_cap, power_lim)
         return np.clip(u_cmd, 0.0, u_max)
 
     def _step(self, t_s: float, step: int, n: np.ndarray, P: np.ndarray, u_cmd: np.ndarray) -> None:
-        c = self.config
-        dt = c.dt_s
-        n_pos = np.maximum(n, 0.0)
-        u_exp = self.healthy_input(u_cmd, n_pos)
-        deficit = (self._Ip * u_exp * n_pos - P) / self._Ph
-        r_meas = P / self._Ph
-        a = dt / (c.estimate_tau_ms * 1e-3)
-        self._r_f += a * (r_meas - self._r_f)
-        self._d_f += a * (deficit - self._d_f)
-
-        # Speed residual of eq. (12) over the window (telescoping sum).
-        W = self._ring.shape[0]
-        speed_def = np.zeros(N_ROTORS)
-        if self._prev_n is not None:
-            pred = np.maximum(self._prev_n + dt * (-self._K * self._prev_n**2 + self._prev_u_exp), 0.0)
-            inc = n_pos - pred
-            self._ring[self._ring_pos] = inc
-            self._ring_pos = (self._ring_pos + 1) % W
-            self._ring_count = min(self._ring_count + 1, W)
-            # Divided by the full window even while it fills (after a start or a gap): conservative,
-            # and the telescoped noise is the same, so no wait for the window to fill.
-            speed_def = -self._ring.sum(axis=0) / (W * dt)
-        self._prev_n = n_pos
-        self._prev_u_exp = u_exp
-
-        pwr_ev = deficit > c.power_tol
-        spd_ev = speed_def > c.speed_tol_rad_s2
-        gate = r_meas < c.max_fraction
-        suspect = (pwr_ev | spd_ev) & gate
-        free = ~self._latched
-        if np.any(free):
-            k = self.counters
-            k.max_power_deficit = max(k.max_power_deficit, float(np.max(deficit[free])))
-            k.max_speed_deficit_rad_s2 = max(k.max_speed_deficit_rad_s2, float(np.max(speed_def[free])))
-            fg = free & gate
-            if np.any(fg):
-                k.max_gated_power_deficit = max(k.max_gated_power_deficit, float(np.max(deficit[fg])))
-                k.max_gated_speed_deficit_rad_s2 = max(k.max_gated_speed_deficit_rad_s2,
-                                                       float(np.max(speed_def[fg])))
-        N = c.debounce_steps
-        changed = False
-        for i in range(N_ROTORS):
-            if self._latched[i]:
-                changed |= self._track(i, t_s, step, float(deficit[i]), float(self._d_f[i]), r_meas[i], N)
-                continue
-            if suspect[i]:
-                self._suspect[i] += 1
-                self._suspect_r_sum[i] += r_meas[i]
-                self._suspect_pwr[i] = bool(pwr_ev[i])
-            else:
-                self._suspect[i] = 0
-                self._suspect_r_sum[i] = 0.0
-            if self._suspect[i] >= N:
-                r = float(np.clip(self._suspect_r_sum[i] / self._suspect[i], 0.0, 1.0))
-                self._latched[i] = True
-                self._r_hat[i] = r
-                self._r_basis[i] = r
-                self._r_event[i] = r
-                self._r_f[i] = r  # the filter still remembers the healthy power: restart it at the estimate
-                self._raise[i] = 0
-                self._suspect[i] = 0
-                self._suspect_r_sum[i] = 0.0
-                self.counters.detections += 1
-                self.events.append(DetectionEvent(t_s, step, i + 1, EVENT_LOST, r,
-                                                  "power" if self._suspect_pwr[i] else "speed"))
-                changed = True
-        changed |= self._probe_clock(step)
+        """The kernel, then the rare parts: bad input, gap count, counters, events, probe clock, publish."""
+        gap = self._last_step is not None and step != self._last_step + 1
+        k = self.counters
+        G = self._G
+        if (k.max_power_deficit, k.max_speed_deficit_rad_s2, k.max_gated_power_deficit,
+                k.max_gated_speed_deficit_rad_s2) != self._margins:
+            self._seed_margins()  # first step, or the counters were replaced or edited
+        out = _detector_step(n, P, u_cmd, G, self._S, self._F, self._I, self._ring, gap)
+        if out & _R_BAD:
+            k.bad_telemetry += 1
+            return
+        if gap:
+            k.step_gaps += 1
+        self._last_step = step
+        if out & _R_MAX:
+            m = self._margins = tuple(G[_G_MAX_PWR:_G_MAX_GATED_SPD + 1].tolist())
+            (k.max_power_deficit, k.max_speed_deficit_rad_s2, k.max_gated_power_deficit,
+             k.max_gated_speed_deficit_rad_s2) = m
+        if out & _R_EVENTS:
+            self._record_events(t_s, step)
+        changed = bool(out & _R_CHANGED)
+        self._any_latched = bool(out & _R_LATCHED)
+        if self._any_latched or self._probing or self._probe_step0 is not None:
+            changed |= self._probe_clock(step)
         if changed:
             self._publish(self._choose())
 
+    def _seed_margins(self) -> None:
+        """Copy the max_* counters into the kernel's state (the kernel only raises them)."""
+        k = self.counters
+        m = self._margins = (k.max_power_deficit, k.max_speed_deficit_rad_s2, k.max_gated_power_deficit,
+                             k.max_gated_speed_deficit_rad_s2)
+        self._G[_G_MAX_PWR:_G_MAX_GATED_SPD + 1] = m
+
+    def _record_events(self, t_s: float, step: int) -> None:
+        """The kernel's per-rotor event codes of this step -> DetectionEvents, in motor order."""
+        codes = self._I[_I_EVENT].tolist()
+        for i, code in enumerate(codes):
+            if code == _EV_NONE:
+                continue
+            if code == _EV_LOST:
+                self.counters.detections += 1
+                r = float(self._F[_F_R_HAT, i])
+                channel = "power" if self._I[_I_SUSPECT_PWR, i] else "speed"
+                self.events.append(DetectionEvent(t_s, step, i + 1, EVENT_LOST, r, channel))
+            elif code == _EV_RESTORED:
+                self.counters.clears += 1
+                self.events.append(DetectionEvent(t_s, step, i + 1, EVENT_RESTORED, float(self._F[_F_R_F, i])))
+            else:
+                self.events.append(DetectionEvent(t_s, step, i + 1, EVENT_ESTIMATE, float(self._F[_F_R_HAT, i])))
+
     def _probe_clock(self, step: int) -> bool:
         """Probe pulses: FD_PROBE_MS long every FD_PROBE_S from the first latch on; True when it toggled."""
-        c = self.config
-        if not np.any(self._latched):
+        c = self._config
+        if not self._any_latched:
             self._probe_step0 = None
             active = False
         else:
@@ -479,60 +702,19 @@ class FaultDetector:
             elif c.probe_period_s <= 0.0:
                 active = True
             else:
-                period = max(1, int(round(c.probe_period_s / c.dt_s)))
-                pulse = max(1, int(round(c.probe_ms * 1e-3 / c.dt_s)))
+                period = self._probe_period
                 since = step - self._probe_step0
-                active = since >= period and since % period < pulse
+                active = since >= period and since % period < self._probe_pulse
         toggled = active != self._probing
         self._probing = active
         return toggled
 
-    def _track(self, i: int, t_s: float, step: int, deficit: float, deficit_f: float, r_meas: float,
-               N: int) -> bool:
-        """Estimator of a latched motor; True when its published basis or latch changed.
-
-        A step counts as saturated when both the step's power deficit and its low-passed value
-        ``deficit_f`` exceed FD_EST_TOL: the sample alone would pick steps with negative noise when the
-        motor is asked just what it has (and bias the estimate low); the filter alone lags behind a
-        restore (and would make the estimate follow the power up instead of clearing).
-        """
-        c = self.config
-        if deficit_f > c.estimate_tol and deficit > c.estimate_tol:  # delivers less than asked: power is r P_h
-            self._r_hat[i] += (c.dt_s / (c.estimate_tau_ms * 1e-3)) * (r_meas - self._r_hat[i])
-            self._r_hat[i] = min(max(self._r_hat[i], 0.0), 1.0)
-            self._raise[i] = 0
-        elif self._r_f[i] > self._r_hat[i] + c.estimate_tol:  # delivered more than a failed motor could
-            self._raise[i] += 1
-        else:
-            self._raise[i] = 0
-        if self._raise[i] >= N:
-            # Proof of more power than believed (a motor at r delivers at most r P_h whatever it is asked):
-            # clear it. If it is still limited at a new level, the next saturation re-detects it there.
-            self._latched[i] = False
-            self._r_hat[i] = 1.0
-            self._r_basis[i] = 1.0
-            self._r_event[i] = 1.0
-            self._raise[i] = 0
-            self._suspect[i] = 0
-            self._suspect_r_sum[i] = 0.0
-            self._ring[:, i] = 0.0  # the window holds the failed period's deficit: forget it
-            self.counters.clears += 1
-            self.events.append(DetectionEvent(t_s, step, i + 1, EVENT_RESTORED, float(self._r_f[i])))
-            return True
-        if abs(self._r_hat[i] - self._r_event[i]) >= EVENT_ESTIMATE_STEP:
-            self._r_event[i] = self._r_hat[i]
-            self.events.append(DetectionEvent(t_s, step, i + 1, EVENT_ESTIMATE, float(self._r_hat[i])))
-        if abs(self._r_hat[i] - self._r_basis[i]) >= max(c.publish_step, 1e-12):
-            self._r_basis[i] = self._r_hat[i]
-            return True
-        return False
-
     def _choose(self) -> FailureStatus:
-        if not np.any(self._latched):
+        if not self._any_latched:
             return HEALTHY
-        idx = np.flatnonzero(self._latched)
-        i = int(idx[np.argmin(self._r_basis[idx])])
-        r_pub = min(1.0, max(0.0, float(self._r_basis[i]) + (self.config.probe if self._probing else 0.0)))
+        latched, r_basis = self._I[_I_LATCHED].tolist(), self._F[_F_R_BASIS].tolist()
+        i = min((j for j in range(N_ROTORS) if latched[j]), key=r_basis.__getitem__)  # first of the smallest
+        r_pub = min(1.0, max(0.0, r_basis[i] + (self.config.probe if self._probing else 0.0)))
         return FailureStatus(i + 1, r_pub)
 
     def _publish(self, status: FailureStatus) -> FailureStatus:

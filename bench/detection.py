@@ -1,6 +1,7 @@
 """Fault-detection benchmark: the detector as the closed loop's status source, paper preset controller.
 
 python bench/detection.py [--json] [--matrix-duration S] [--healthy-duration S] [--no-noise-matrix] [--quick]
+python bench/detection.py --timing [--json] [--timing-duration S] [--repeats N]
 
 Prints (or, with --json, writes one JSON object to stdout):
 - matrix: every motor 1..6 at 66%, 33% and 0% remaining power, failure at t = 0.5 s from steady healthy
@@ -12,6 +13,9 @@ Prints (or, with --json, writes one JSON object to stdout):
 - total_loss: motor 1 at 0% for 20 s, detector against known failure (what happens when yaw is given up);
 - restore, ramp and second_failure: a restore (MAV_CMD_INJECT_FAILURE type OK), a failure ramped over 0.5 s
   and a second motor failing.
+With --timing, only the detector's own cost: the telemetry of a healthy run (case1's gust, failures removed,
+with ESC noise) and of a failed-motor run (case3: motor 1 at 33 %, latched, probe pulses) is recorded from the
+closed loop, then replayed into fresh detectors; per ``update`` call: median, mean, 99th percentile, us.
 The machine is shared: wall times are indicative only.
 """
 
@@ -170,6 +174,60 @@ def scripted(b: Bench, failures, duration_s: float, restore: tuple[float, int] |
             "final_speed_m_s": round(float(np.linalg.norm(x[0:3])), 4)}
 
 
+class _Recorder:
+    """A status source that records what the detector is given (time, previous command, telemetry)."""
+
+    def __init__(self, det: FaultDetector) -> None:
+        self.det = det
+        self.inputs: list = []
+
+    def update(self, t_s, u_cmd_prev, telemetry):
+        self.inputs.append((t_s, np.array(u_cmd_prev, dtype=float), telemetry))
+        return self.det.update(t_s, u_cmd_prev, telemetry)
+
+
+def _replay_us(af, inputs: list, repeats: int) -> tuple[dict, list]:
+    """Per-update wall time (us) of fresh detectors fed ``inputs``; the first call of the process is apart."""
+    perf = time.perf_counter_ns
+    samples: list[int] = []
+    first_call_ms = None
+    statuses = []
+    for r in range(repeats):
+        det = FaultDetector(af)
+        out = []
+        for t_s, u, tel in inputs:
+            t0 = perf()
+            s = det.update(t_s, u, tel)
+            dt = perf() - t0
+            out.append(s)
+            if r == 0 and first_call_ms is None and tel is not None:
+                first_call_ms = dt * 1e-6  # the process's first update with telemetry (a compile would show here)
+            else:
+                samples.append(dt)
+        statuses = out
+    us = np.asarray(samples, dtype=float) * 1e-3
+    return {"updates": len(inputs), "repeats": repeats, "median_us": round(float(np.median(us)), 2),
+            "mean_us": round(float(np.mean(us)), 2), "p99_us": round(float(np.percentile(us, 99)), 2),
+            "first_call_ms": round(first_call_ms, 3), "events": len(det.events)}, statuses
+
+
+def timing(b: Bench, duration_s: float, repeats: int) -> dict:
+    """The detector's cost per update over recorded healthy and failed-motor telemetry (see the docstring)."""
+    runs = {"healthy": (dataclasses.replace(load_scenario("case1"), failures=()), NOISE),
+            "failed": (load_scenario("case3"), None)}
+    out: dict = {"benchmark": "detection_timing", "duration_s": duration_s}
+    for name, (sc, pc) in runs.items():
+        rec = _Recorder(FaultDetector(b.af))
+        res = run_closed_loop(sc, b.controller(), b.af, status_source=rec, duration_s=duration_s, plant_config=pc)
+        entry, statuses = _replay_us(b.af, rec.inputs, repeats)
+        entry["case"] = sc.name
+        entry["noise"] = pc is not None
+        entry["replay_matches_closed_loop"] = list(statuses) == list(res.statuses)
+        entry["latched_steps"] = sum(s.motor is not None for s in statuses)
+        out[name] = entry
+    return out
+
+
 def _fmt_ms(v):
     return "-" if v is None else f"{v:.0f}"
 
@@ -217,11 +275,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--healthy-duration", type=float, default=20.0, help="seconds per healthy run (default 20)")
     ap.add_argument("--no-noise-matrix", action="store_true", help="skip the matrix with ESC noise on")
     ap.add_argument("--quick", action="store_true", help="matrix only (noise-free), no 20 s runs")
+    ap.add_argument("--timing", action="store_true", help="only the detector's cost per update (replayed telemetry)")
+    ap.add_argument("--timing-duration", type=float, default=20.0, help="seconds per timing recording (default 20)")
+    ap.add_argument("--repeats", type=int, default=3, help="replays per timing recording (default 3)")
     args = ap.parse_args(argv)
     if not (0.6 < args.matrix_duration <= 60 and 0 < args.healthy_duration <= 60):
         ap.error("--matrix-duration must be in (0.6, 60] s and --healthy-duration in (0, 60] s")
+    if not (0 < args.timing_duration <= 60 and 1 <= args.repeats <= 100):
+        ap.error("--timing-duration must be in (0, 60] s and --repeats in [1, 100]")
     wall0 = time.perf_counter()
     b = Bench()
+    if args.timing:
+        r = timing(b, args.timing_duration, args.repeats)
+        r["wall_s"] = round(time.perf_counter() - wall0, 1)
+        ok = all(r[k]["replay_matches_closed_loop"] for k in ("healthy", "failed"))
+        if args.json:
+            print(json.dumps(r))
+        else:
+            for k in ("healthy", "failed"):
+                e = r[k]
+                print(f"{k:8s} ({e['case']}, {e['updates']} updates x {e['repeats']}): median {e['median_us']} us, "
+                      f"mean {e['mean_us']} us, p99 {e['p99_us']} us, first call {e['first_call_ms']} ms, "
+                      f"latched steps {e['latched_steps']}, replay = closed loop {e['replay_matches_closed_loop']}")
+        return 0 if ok else 1
     r: dict = {"benchmark": "detection", "controller": "ampc, paper preset", "fail_at_s": FAIL_AT_S,
                "matrix_duration_s": args.matrix_duration, "noise": NOISE,
                "detector_config": dataclasses.asdict(DetectorConfig())}
