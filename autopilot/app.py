@@ -43,6 +43,8 @@ from evtol.wire.hil import mavlink
 from evtol.wire.motor_bus import EscCommand, EscElectrical, EscStatus, MotorBusCodec, StepTracker
 
 DT_US = 1000
+_NO_TORQUE = np.full(6, np.nan)  # the applied torque is not in ESC telemetry (EscReport.u_applied_rad_s2)
+_NO_TORQUE.flags.writeable = False
 
 
 class LinkState(enum.Enum):
@@ -292,13 +294,13 @@ class Autopilot:
             return
         if k * DT_US * 1e-6 < self.now_s:
             self._restart()
-        n = np.array([statuses[i].rotor_speed_rad_s for i in range(1, 7)])
-        power = np.array([statuses[i].power_W for i in range(1, 7)])
-        flags = np.array([statuses[i].flags for i in range(1, 7)])
+        esc = [statuses[i] for i in range(1, 7)]
+        n = np.array([e.rotor_speed_rad_s for e in esc])
+        power = np.array([e.power_W for e in esc])
+        flags = np.array([e.flags for e in esc])
         self.now_s = k * DT_US * 1e-6
-        s = hil.plant_state_from_odometry(odom, n)
-        x = plant_to_design(s)
-        report = EscReport(k, self._n_prev if self._n_prev is not None else n, power, np.full(6, np.nan), flags)
+        x = plant_to_design(hil.plant_state_from_odometry(odom, n))
+        report = EscReport(k, self._n_prev if self._n_prev is not None else n, power, _NO_TORQUE, flags)
         self._n_prev = n
         self.status = self.detector.update(self.now_s, self._u_prev, report if k > 0 else None)
         events = getattr(self.detector, "events", None)
@@ -330,14 +332,12 @@ class Autopilot:
             override = self.on_step(self.now_s, x, self.status, out)
             if override is not None:
                 u = override
-        u = np.where(np.isfinite(u), u, 0.0)
         if out is not None:
             self.last_output = out
         self.last_x = x
         self.last_power = power
         self.last_flags = flags
-        self._send(k, u)
-        self._u_prev = u
+        self._u_prev = self._send(k, u)
         self.counters.steps += 1
         self.counters.last_step = k
         self.load_fraction = 0.99 * self.load_fraction + 0.01 * (time.perf_counter() - t0) / (DT_US * 1e-6)
@@ -354,10 +354,13 @@ class Autopilot:
         self._last_poll_wall = wall
         self.on_poll(self._gcs_clock)
 
-    def _send(self, k: int, u: np.ndarray) -> None:
-        """The six ESC commands of step k (finite, never negative)."""
-        u = np.maximum(np.where(np.isfinite(u), u, 0.0), 0.0)
-        self.can.send_batch([self.codec.encode(EscCommand(i + 1, float(u[i]), k)) for i in range(6)])
+    def _send(self, k: int, u: np.ndarray) -> np.ndarray:
+        """The six ESC commands of step k (finite, never negative); returns what was sent (6,)."""
+        u = np.nan_to_num(np.asarray(u, dtype=float), nan=0.0, posinf=0.0, neginf=0.0)
+        np.maximum(u, 0.0, out=u)
+        enc = self.codec.encode
+        self.can.send_batch([enc(EscCommand(i, ui, k)) for i, ui in enumerate(u.tolist(), 1)])
+        return u
 
     def run(self, max_wall_s: float = math.inf) -> int:
         wall0 = time.monotonic()
@@ -375,15 +378,15 @@ class Autopilot:
                     time.sleep(0.1)
                     continue
             try:
+                # Nothing is left buffered in this process after an _ingest, so wait first: the select
+                # returns at once when the kernel already holds data (one _ingest per step, not two).
+                self._wait(0.05)
                 self._ingest()
                 ready = self._ready_step()
                 if ready is None:
                     if self.on_poll is not None and time.monotonic() - self._last_poll_wall > 0.02:
                         self._poll_gcs()
-                    self._wait(0.05)
-                    self._ingest()
-                    ready = self._ready_step()
-                if ready is not None:
+                else:
                     try:
                         self._control(*ready)
                     except (hil.LinkClosedError, can.CanError):

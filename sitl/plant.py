@@ -36,12 +36,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from numba import njit  # noqa: E402
 
 from evtol.airframe import AirframeError, load_airframe
 from evtol.cli import CliError, Parser, run_cli
-from evtol.dynamics import P_G, plant_derivative  # noqa: E402
-from evtol.frames import quat_to_dcm  # noqa: E402
 from evtol.wire import hil
 from evtol.wire.can_tcp import DEFAULT_PORT as CAN_PORT
 from evtol.wire.can_tcp import TcpCanHub
@@ -197,7 +194,7 @@ class PlantProcess:
         k = pl.k
         s = pl.s
         telem = pl.telemetry()
-        sf_B = specific_force_B(s, telem.u_applied_rad_s2, pl.p)
+        sf_B = pl.specific_force_B()
         t_us = int(round(k * pl.config.dt_s * 1e6))
         sensor, odom = hil.sensor_messages(t_us, s, sf_B)
         msgs = [sensor, odom]
@@ -271,13 +268,16 @@ class PlantProcess:
         u = np.array([got[i] for i in range(1, 7)])
         return u
 
-    def record(self, u: np.ndarray) -> None:
-        pl = self.plant
+    def record(self, t_s: float, x: np.ndarray, u: np.ndarray) -> None:
+        """Log the step just taken: its start time and state x (18,), the command u (6,), the true
+        u_max (6,) and the motor power in % of hover at its start (from what the ESCs applied)."""
+        n, u_max, u_applied = self.plant.applied()
         r = self._rec
-        r["t_s"].append(pl.t_s)
-        r["x"].append(pl.design_state())
+        r["t_s"].append(t_s)
+        r["x"].append(x)
         r["u"].append(u.copy())
-        r["u_max"].append(pl.input_limit())
+        r["u_max"].append(u_max)
+        r["power_pct"].append(100.0 * self.af.rotor_spin_kg_m2 * u_applied * n / self._ph)
 
     # ---- runs -----------------------------------------------------------------------------------
     def run(self) -> int:
@@ -307,11 +307,9 @@ class PlantProcess:
                     self.counters.deadline_misses += 1
                     u = self._u_last
             self._u_last = u
-            self.record(u)
-            n_before = self.plant.s[13:19].copy()
-            u_applied = np.clip(u, 0.0, self.plant.input_limit())
-            self._rec["power_pct"].append(100.0 * self.af.rotor_spin_kg_m2 * u_applied * n_before / self._ph)
+            t_before, x_before = self.plant.t_s, self.plant.design_state()
             self.plant.step(u)
+            self.record(t_before, x_before, u)
             self.counters.steps += 1
             if o.lockstep and math.isfinite(o.speed_factor):
                 target = wall0 + (self.plant.t_s - sim0) / o.speed_factor
@@ -378,21 +376,6 @@ class PlantProcess:
             self.link.close()
         self.server.close()
         self.hub.close()
-
-
-@njit(cache=True)
-def specific_force_B(s: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """What an accelerometer at the CG measures, body frame, m/s^2: vdot + w x v - R^T g."""
-    sd = plant_derivative(s, u, p)
-    R = quat_to_dcm(s[6:10])
-    vx, vy, vz = s[3], s[4], s[5]
-    wx, wy, wz = s[10], s[11], s[12]
-    g = p[P_G]
-    out = np.empty(3)
-    out[0] = sd[3] + (wy * vz - wz * vy) - R[2, 0] * g
-    out[1] = sd[4] + (wz * vx - wx * vz) - R[2, 1] * g
-    out[2] = sd[5] + (wx * vy - wy * vx) - R[2, 2] * g
-    return out
 
 
 def _speed_factor(text: str) -> float:

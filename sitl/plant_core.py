@@ -22,9 +22,11 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from evtol.airframe import N_ROTORS, Airframe
 from evtol.dynamics import (
+    P_G,
     P_UCAP,
     esc_apply,
     gear_loads,
@@ -32,14 +34,53 @@ from evtol.dynamics import (
     hover_state,
     input_limit,
     pack_params,
+    plant_derivative,
     rk4_step,
 )
-from evtol.frames import design_to_plant, plant_to_design
+from evtol.frames import design_to_plant, plant_to_design, quat_to_dcm
 from evtol.lpv import LPVFamily, build_family, rho_from_speed
 from sitl.esc import MotorFailure, available_power_W
 
 FLAG_POWER_LIMIT = 1
 FLAG_TORQUE_LIMIT = 2
+
+
+@njit(cache=True)
+def specific_force_B(s: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """What an accelerometer at the CG measures, body frame FRD, m/s^2: vdot_B + w x v_B - R^T g.
+
+    s (19,) plant state, u (6,) applied inputs rad/s^2, p packed parameters. Shape (3,).
+    """
+    sd = plant_derivative(s, u, p)
+    R = quat_to_dcm(s[6:10])
+    vx, vy, vz = s[3], s[4], s[5]
+    wx, wy, wz = s[10], s[11], s[12]
+    g = p[P_G]
+    out = np.empty(3)
+    out[0] = sd[3] + (wy * vz - wz * vy) - R[2, 0] * g
+    out[1] = sd[4] + (wz * vx - wx * vz) - R[2, 1] * g
+    out[2] = sd[5] + (wx * vy - wy * vx) - R[2, 2] * g
+    return out
+
+
+@njit(cache=True)
+def _step_kernel(s, u_cmd, p_avail_W, p, dt):
+    """One plant step in one compiled call: (s after dt, u_max (6,) and applied u (6,) at the start of
+    the step, limit flags (6,), specific force (3,) at the new state with the applied u).
+
+    The same arithmetic as esc_apply, _flags, rk4_step and specific_force_B called one by one.
+    """
+    n = s[13:19]
+    umax = input_limit(n, p_avail_W, p)
+    u_applied = np.empty(6)
+    flags = np.zeros(6, dtype=np.int64)
+    ucap = p[P_UCAP]
+    for i in range(6):
+        u_applied[i] = min(max(u_cmd[i], 0.0), umax[i])
+        if u_cmd[i] > umax[i]:
+            flags[i] = FLAG_POWER_LIMIT if umax[i] < ucap else FLAG_TORQUE_LIMIT
+    s_new = rk4_step(s, u_cmd, p_avail_W, p, dt)
+    return s_new, umax, u_applied, flags, specific_force_B(s_new, u_applied, p)
 
 
 @dataclass(frozen=True)
@@ -160,6 +201,10 @@ class NonlinearPlant:
             self._c.u_cmd[:] = self.af.hover_input_rad_s2
             self._c.u_applied[:] = self.af.hover_input_rad_s2
         self._n_at_apply = self.s[13:19].copy()
+        # (start, end, powers): available power is constant for t in [start, end) (see _available)
+        self._avail: tuple[float, float, np.ndarray] | None = None
+        self._u_max_at_apply = self.input_limit()
+        self._sf_for: tuple[np.ndarray, np.ndarray] | None = None  # (state, specific force) of the last step
 
     # ---- interface shared with LpvPlant ------------------------------------------------------
     @property
@@ -182,11 +227,36 @@ class NonlinearPlant:
         return self.s[13:19].copy()
 
     def available_power_W(self) -> np.ndarray:
-        return available_power_W(self.af, tuple(self._c.failures), self.t_s)
+        """Available power per motor now, W, shape (6,) (a fresh array)."""
+        return self._available().copy()
+
+    def _available(self) -> np.ndarray:
+        """Available power now (shared array, do not modify): recomputed only when the failure schedule
+        can have changed it (a failure starting, a ramp running, an injection or a restore)."""
+        t = self.t_s
+        a = self._avail
+        if a is not None and a[0] <= t < a[1]:
+            return a[2]
+        p = available_power_W(self.af, tuple(self._c.failures), t)
+        self._avail = (t, _constant_until(self._c.failures, t), p)
+        return p
 
     def input_limit(self) -> np.ndarray:
         """The true u_max (6,) at this instant (eq. 14 with the real remaining power)."""
-        return input_limit(self.s[13:19], self.available_power_W(), self.p)
+        return input_limit(self.s[13:19], self._available(), self.p)
+
+    def applied(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Of the last step, at its start: rotor speeds n (6,) rad/s, the true u_max (6,) and the applied
+        u (6,) rad/s^2 (the command clipped to [0, u_max], what the ESCs delivered). Fresh arrays."""
+        return self._n_at_apply.copy(), self._u_max_at_apply.copy(), self._c.u_applied.copy()
+
+    def specific_force_B(self) -> np.ndarray:
+        """What an accelerometer at the CG measures now, body FRD, m/s^2 (3,), with the inputs of the
+        last step applied. Kept from the step's compiled call; recomputed if ``s`` was replaced since."""
+        c = self._sf_for
+        if c is not None and c[0] is self.s:
+            return c[1].copy()
+        return specific_force_B(self.s, self._c.u_applied, self.p)
 
     def gear_loads(self) -> GearLoads:
         """Penetration and normal force of the four gear contact points now (see ``GearLoads``)."""
@@ -196,10 +266,12 @@ class NonlinearPlant:
     def inject(self, failure: MotorFailure) -> None:
         """Add a failure (its at_s is absolute simulated time)."""
         self._c.failures.append(failure)
+        self._avail = None
 
     def restore(self, motor: int) -> None:
         """Remove every failure of ``motor`` (MAV_CMD_INJECT_FAILURE type OK)."""
         self._c.failures = [f for f in self._c.failures if f.motor != motor]
+        self._avail = None
 
     def telemetry(self) -> EscTelemetry:
         """ESC reports for the step just taken: speed and shaft power I_p u n (noisy if configured).
@@ -220,11 +292,13 @@ class NonlinearPlant:
     def step(self, u_cmd: np.ndarray) -> None:
         """Advance one dt with commands u_cmd (6,). Non-finite commands are refused (previous held)."""
         u_cmd = self._accept(u_cmd)
-        p_avail = self.available_power_W()
+        p_avail = self._available()
         self._n_at_apply = self.s[13:19].copy()
-        self._c.u_applied = esc_apply(u_cmd, self.s[13:19], p_avail, self.p)
-        self._c.flags = _flags(u_cmd, self.s[13:19], p_avail, self.p)
-        self.s = rk4_step(self.s, u_cmd, p_avail, self.p, self.config.dt_s)
+        s_new, self._u_max_at_apply, self._c.u_applied, self._c.flags, sf_B = _step_kernel(
+            self.s, u_cmd, p_avail, self.p, self.config.dt_s
+        )
+        self.s = s_new
+        self._sf_for = (s_new, sf_B)
         self._c.k += 1
         self._c.counters.steps += 1
 
@@ -235,6 +309,17 @@ class NonlinearPlant:
             return self._c.u_cmd
         self._c.u_cmd = u.copy()
         return self._c.u_cmd
+
+
+def _constant_until(failures: list[MotorFailure], t_s: float) -> float:
+    """End of the interval [t_s, end) over which ``available_power_W`` stays what it is at t_s."""
+    end = math.inf
+    for f in failures:
+        if t_s < f.at_s:
+            end = min(end, f.at_s)
+        elif f.ramp_s > 0.0 and t_s < f.at_s + f.ramp_s:
+            return t_s  # ramping: changes every step
+    return end
 
 
 def _flags(u_cmd: np.ndarray, n: np.ndarray, p_avail: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -272,7 +357,8 @@ class LpvPlant(NonlinearPlant):
         u_cmd = self._accept(u_cmd)
         n = self.x[12:18]
         self._n_at_apply = n.copy()
-        p_avail = self.available_power_W()
+        p_avail = self._available()
+        self._u_max_at_apply = input_limit(n, p_avail, self.p)
         u = esc_apply(u_cmd, n, p_avail, self.p)
         self._c.u_applied = u
         self._c.flags = _flags(u_cmd, n, p_avail, self.p)

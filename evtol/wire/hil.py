@@ -237,16 +237,20 @@ def sensor_messages(step_time_usec: int, s: np.ndarray, specific_force_B: np.nda
 
 
 def plant_state_from_odometry(odom, rotor_speed_rad_s: np.ndarray) -> np.ndarray:
-    """Plant state s (19,) from an ODOMETRY message (NED / body FRD) and six rotor speeds."""
-    s = np.empty(19)
-    s[0:3] = (odom.x, odom.y, odom.z)
-    s[3:6] = (odom.vx, odom.vy, odom.vz)
-    q = np.asarray(odom.q, dtype=float)
-    nq = float(np.sqrt(np.sum(q * q)))
-    s[6:10] = q / nq if nq > 0 and math.isfinite(nq) else (1.0, 0.0, 0.0, 0.0)
-    s[10:13] = (odom.rollspeed, odom.pitchspeed, odom.yawspeed)
-    s[13:19] = rotor_speed_rad_s
-    return s
+    """Plant state s (19,) from an ODOMETRY message (NED / body FRD) and six rotor speeds.
+
+    The quaternion is normalised; a zero or non-finite one gives the identity attitude.
+    """
+    q = odom.q
+    q0, q1, q2, q3 = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    nq = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    if nq > 0 and math.isfinite(nq):
+        q0, q1, q2, q3 = q0 / nq, q1 / nq, q2 / nq, q3 / nq
+    else:
+        q0, q1, q2, q3 = 1.0, 0.0, 0.0, 0.0
+    n = rotor_speed_rad_s
+    return np.array((odom.x, odom.y, odom.z, odom.vx, odom.vy, odom.vz, q0, q1, q2, q3,
+                     odom.rollspeed, odom.pitchspeed, odom.yawspeed, n[0], n[1], n[2], n[3], n[4], n[5]), dtype=float)
 
 
 def inject_failure_command(target_system: int, target_component: int, motor: int, failure_type: int,
