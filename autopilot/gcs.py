@@ -73,7 +73,6 @@ STATUSTEXT_LEN = 50
 _MAX_STATUSTEXT_CHUNKS = 255  # chunk_seq is a uint8
 _UDP_MAX = 65535
 _STATUS_POLL_US = 20_000  # telemetry is read at least every 20 ms sim time to report state changes
-_STAGGER_US = 1_000  # phase step between streams (the 1 kHz loop period)
 
 _CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 _PARAM_INT_TYPES = {
@@ -377,6 +376,7 @@ class GcsEndpoint:
         self._started = False
         self._telemetry: VehicleTelemetry | None = None
         self._last_telemetry_us: int | None = None
+        self._earliest_due_us: float | None = None  # no stream is due before this sim time (None: rescan)
         self._telemetry_ok = False
         self._pending: dict[Hashable, _Pending] = {}
         self._last_seq: dict[tuple[str, int, int], int] = {}
@@ -513,6 +513,7 @@ class GcsEndpoint:
             for p in self._pending.values():
                 p.started_us = now_us
             self._last_telemetry_us = None
+            self._earliest_due_us = None
         self._now_us = now_us
         self._started = True
         for lk in self._links.values():
@@ -547,6 +548,7 @@ class GcsEndpoint:
             self._handle_datagram(lk, data, addr)
 
     def _handle_datagram(self, lk: _Link, data: bytes, addr: tuple[str, int]) -> None:
+        self._earliest_due_us = None  # whatever it carries may change stream rates or intervals
         try:
             msgs = lk.mav.parse_buffer(data) or []
         except Exception as exc:  # noqa: BLE001 - a parser failure must not kill the link
@@ -1034,23 +1036,32 @@ class GcsEndpoint:
 
     def _send_streams(self) -> None:
         now = self._now_us
+        if self._earliest_due_us is not None and now < self._earliest_due_us:
+            return  # nothing due (the common poll): skip the scan of every stream on every link
         due: list[tuple[_Link, int]] = []
-        n_links = len(self._links)
-        for li, lk in enumerate(self._links.values()):
-            for si, msg_id in enumerate(self._streams):
+        earliest = math.inf
+        for lk in self._links.values():
+            for msg_id in self._streams:
                 interval = self._interval_us(lk, msg_id)
                 if interval is None:
                     continue
                 nxt = lk.next_due_us.get(msg_id)
                 if nxt is None:
-                    # Stagger the streams by one loop period each so they do not all fall on one poll.
-                    nxt = now + ((si * n_links + li) * _STAGGER_US) % interval
+                    # Streams start together and stay in phase: the telemetry snapshot they share is taken
+                    # once per poll that has anything due, so in-phase streams cost one snapshot per period.
+                    nxt = now
                     lk.next_due_us[msg_id] = nxt
                 if now >= nxt:
                     due.append((lk, msg_id))
                     nxt += interval
-                    lk.next_due_us[msg_id] = nxt if nxt > now else now + interval
+                    nxt = nxt if nxt > now else now + interval
+                    lk.next_due_us[msg_id] = nxt
+                earliest = min(earliest, nxt)
         stale = self._last_telemetry_us is None or now - self._last_telemetry_us >= _STATUS_POLL_US
+        if self._cfg.auto_statustext:
+            earliest = min(earliest, now + _STATUS_POLL_US if stale else self._last_telemetry_us + _STATUS_POLL_US)
+        # Valid until something changes the schedule: a datagram (rates, intervals, commands) or a time reset.
+        self._earliest_due_us = earliest
         if not due and not (self._cfg.auto_statustext and stale):
             return
         tel = self._fetch_telemetry()
