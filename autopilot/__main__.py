@@ -27,9 +27,10 @@ from autopilot.gcs import GcsConfig, GcsEndpoint, LinkConfig
 from autopilot.params import DEFAULT_CHECKS, ParamDef, default_store
 from autopilot.vehicle import AutopilotVehicle
 from evtol.airframe import AirframeError, load_airframe
-from evtol.cli import CliError, Parser, run_cli
+from evtol.cli import CliError, Parser, int_in, run_cli
 from evtol.lpv import build_all_families
 from evtol.wire import hil
+from evtol.wire.busy_poll import DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
 from evtol.wire.can_tcp import DEFAULT_PORT as CAN_PORT
 
 
@@ -64,6 +65,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="set a parameter at start (repeatable), e.g. SYS_FAILURE_EN=1")
     ap.add_argument("--reconnect-timeout", type=float, default=math.inf,
                     help="exit after this many seconds without the plant (default: retry forever)")
+    ap.add_argument("--busy-poll-us", type=int_in("--busy-poll-us", 0, 999_999),
+                    default=round(DEFAULT_BUSY_POLL_S * 1e6), metavar="US",
+                    help="poll the plant's links this long before blocking, while that pays off "
+                    "(0: always block; default %(default)s; docs/performance.md)")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -93,7 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     controller = HoverController(af, controller_config(params.as_dict()), families)
     detector = FaultDetector(af, DetectorConfig.from_params(params.as_dict()))
     opts = AutopilotOptions(hil_port=args.hil_port, can_port=args.can_port,
-                            reconnect_timeout_s=args.reconnect_timeout, quiet=args.quiet)
+                            reconnect_timeout_s=args.reconnect_timeout, quiet=args.quiet,
+                            busy_poll_s=args.busy_poll_us * 1e-6)
     commander = Commander(af, commander_config(params.as_dict()))
     app = Autopilot(controller, detector, opts, commander=commander)
     app.make_commander = lambda: Commander(af, commander_config(params.as_dict()))

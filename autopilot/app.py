@@ -37,6 +37,8 @@ from autopilot.controller import ControlOutput, HoverController
 from autopilot.scheduler import FailureStatus
 from evtol.frames import plant_to_design
 from evtol.wire import hil
+from evtol.wire.busy_poll import DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
+from evtol.wire.busy_poll import BusyPoll
 from evtol.wire.can_tcp import DEFAULT_PORT as CAN_PORT
 from evtol.wire.can_tcp import TcpCanBus
 from evtol.wire.hil import mavlink
@@ -95,6 +97,8 @@ class AutopilotOptions:
     quiet: bool = False
     #: The ground-station endpoint is polled every this many control steps (and while waiting).
     gcs_poll_every: int = 5
+    #: Busy-poll budget before blocking on the plant's links, s (0: always block; evtol.wire.busy_poll).
+    busy_poll_s: float = DEFAULT_BUSY_POLL_S
 
 
 def _flying(x: np.ndarray, controller: HoverController) -> bool:
@@ -148,6 +152,7 @@ class Autopilot:
         self._relay: dict[int, Callable[[int], None]] = {}
         self._lost_since: float | None = None
         self._sel: tuple[selectors.BaseSelector, selectors.BaseSelector] | None = None  # (HIL, CAN)
+        self.busy_poll = BusyPoll(opts.busy_poll_s)
         self._last_poll_wall = 0.0
         self._gcs_clock = 0.0
         self._gcs_sim_ref = 0.0
@@ -223,13 +228,15 @@ class Autopilot:
         readable means the whole step is in: waiting on it alone wakes this process once per step
         instead of once per link (each wake-up costs a context switch with cold caches). When an
         ODOMETRY is already here and its statuses are not, the wait is on the CAN socket. A COMMAND_ACK
-        or anything else on the HIL link wakes the HIL wait too; timeout_s bounds both.
+        or anything else on the HIL link wakes the HIL wait too; timeout_s bounds both. The wait
+        busy-polls first while that pays off (``busy_poll``, see evtol.wire.busy_poll).
         """
         if self._sel is None:
             self._sel = (selectors.DefaultSelector(), selectors.DefaultSelector())
             self._sel[0].register(self.hil.fileno(), selectors.EVENT_READ)
             self._sel[1].register(self.can.fileno(), selectors.EVENT_READ)
-        self._sel[1 if self._odom else 0].select(timeout_s)
+        sel = self._sel[1 if self._odom else 0]
+        self.busy_poll.wait(lambda: sel.select(0.0), sel.select, timeout_s)
 
     def _ingest(self) -> None:
         assert self.hil is not None and self.can is not None

@@ -38,8 +38,10 @@ from pathlib import Path
 import numpy as np
 
 from evtol.airframe import AirframeError, load_airframe
-from evtol.cli import CliError, Parser, run_cli
+from evtol.cli import CliError, Parser, int_in, run_cli
 from evtol.wire import hil
+from evtol.wire.busy_poll import DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
+from evtol.wire.busy_poll import BusyPoll
 from evtol.wire.can_tcp import DEFAULT_PORT as CAN_PORT
 from evtol.wire.can_tcp import TcpCanHub
 from evtol.wire.hil import mavlink
@@ -85,6 +87,8 @@ class PlantOptions:
     metrics_json: Path | None = None
     record: Path | None = None
     quiet: bool = False
+    #: Busy-poll budget before blocking on the command frames, s (0: always block; evtol.wire.busy_poll).
+    busy_poll_s: float = DEFAULT_BUSY_POLL_S
 
 
 class PlantProcess:
@@ -95,6 +99,7 @@ class PlantProcess:
         self.opts = opts
         self.af = plant.af
         self.codec = MotorBusCodec()
+        self.busy_poll = BusyPoll(opts.busy_poll_s)
         self.tracker = StepTracker()
         self.counters = PlantCounters()
         self.hub = TcpCanHub(opts.host, opts.can_port)
@@ -135,6 +140,10 @@ class PlantProcess:
             self.link.close()
         self.link = None
         self.tracker.reset()
+
+    def _poll_commands(self) -> list:
+        """Frames already waiting for the local ESC nodes, without blocking (one busy-poll probe)."""
+        return self.bus.recv_batch(0.0)
 
     def _handle_hil(self) -> None:
         if self.link is None:
@@ -240,7 +249,7 @@ class PlantProcess:
                 self.publish()
                 resend_at = time.perf_counter() + RESEND_AFTER_S
             timeout = 0.02 if deadline is None else max(0.0, deadline - time.perf_counter())
-            frames = self.bus.recv_batch(timeout)
+            frames = self.busy_poll.wait(self._poll_commands, self.bus.recv_batch, timeout)
             for f in frames:
                 d = self.codec.decode(f)
                 if not isinstance(d, EscCommand):
@@ -421,6 +430,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--record", type=Path, default=None, help="write the state/command series (.npz) at the end")
     ap.add_argument("--connect-timeout", type=float, default=math.inf,
                     help="seconds to wait for the autopilot (default: as long as it takes, like PX4 SITL)")
+    ap.add_argument("--busy-poll-us", type=int_in("--busy-poll-us", 0, 999_999),
+                    default=round(DEFAULT_BUSY_POLL_S * 1e6), metavar="US",
+                    help="poll for the commands this long before blocking, while that pays off "
+                    "(0: always block; default %(default)s; docs/performance.md)")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -461,7 +474,7 @@ def main(argv: list[str] | None = None) -> int:
         hil_port=args.hil_port, can_port=args.can_port, lockstep=not args.no_lockstep,
         speed_factor=args.speed_factor if not (args.no_lockstep and math.isinf(args.speed_factor)) else 1.0,
         duration_s=math.inf if duration is None else duration, connect_timeout_s=args.connect_timeout,
-        metrics_json=args.metrics_json, record=args.record, quiet=args.quiet,
+        metrics_json=args.metrics_json, record=args.record, quiet=args.quiet, busy_poll_s=args.busy_poll_us * 1e-6,
     )
     try:
         proc = PlantProcess(NonlinearPlant(cfg), opts)
