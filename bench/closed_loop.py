@@ -1,7 +1,19 @@
 """Closed-loop benchmark: case 3, 20 s, adaptive MPC, nonlinear plant, in process.
 
-python bench/closed_loop.py [--json] [--case case3] [--controller ampc] [--preset paper] [--solver active_set|piqp]
-Prints sim_s, wall_s, realtime_factor and the per-step latency of the controller (median, p99).
+python bench/closed_loop.py [--json] [--case case3] [--controller ampc] [--preset paper] [--compare]
+                            [--thrash-mb 4] [--no-replay]
+
+Prints sim_s, wall_s, realtime_factor and the per-step latency of the controller (median, p99) for the
+shipped controller (compiled control step and QP kernel) and for its reference implementation
+(``HoverController(..., compiled=False)``: the numpy/scipy formulation, i.e. the code before the
+kernels). ``--compare`` adds PIQP-only and rebuild-every-solve variants.
+
+Then (unless ``--no-replay``) the cost of one ``HoverController.update`` call alone: the (state, status)
+inputs of the run are recorded and replayed into a fresh controller, timing each call, once back to
+back (warm caches, as in the in-process loop) and once with a cache-thrashing workload between calls
+(a write to every cache line of a ``--thrash-mb`` array, 4 MB by default: more than this machine's L2,
+as the ~1 ms of other Python code and socket waits between two steps of the autopilot process are).
+Plan steps (apply the next move) and solve steps (a QP) are reported apart, with the mean per step.
 Compare ratios within one run: the machine is shared.
 """
 
@@ -15,6 +27,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # b
 import argparse  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
+import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -26,19 +39,25 @@ from sitl.harness import metrics, run_closed_loop  # noqa: E402
 from sitl.scenario import load_scenario  # noqa: E402
 
 
-def run(case: str, controller: str, preset: str, solver: str, rho_tol: float | None, duration: float,
-        af, fams) -> dict:
+def make_controller(controller: str, preset: str, solver: str, rho_tol: float | None, af, fams,
+                    compiled: bool = True) -> HoverController:
     values = load_preset(preset)
     values["MPC_MODE"] = 0.0 if controller == "ampc" else 1.0
     values["MPC_SOLVER"] = 1.0 if solver == "active_set" else 0.0
     if rho_tol is not None:
         values["MPC_RHO_TOL"] = rho_tol
-    ctl = HoverController(af, controller_config(values), fams)
+    return HoverController(af, controller_config(values), fams, compiled=compiled)
+
+
+def run(case: str, controller: str, preset: str, solver: str, rho_tol: float | None, duration: float,
+        af, fams, compiled: bool = True) -> dict:
+    ctl = make_controller(controller, preset, solver, rho_tol, af, fams, compiled)
     res = run_closed_loop(load_scenario(case), ctl, af, duration_s=duration, controller_name=controller)
     m = metrics(res)
     step_ms = 1e3 * res.step_s
     return {
         "case": case, "controller": controller, "preset": preset, "solver": solver,
+        "implementation": "compiled" if compiled else "reference",
         "rho_rebuild_tol": ctl.config.rho_rebuild_tol,
         "sim_s": m["sim_s"], "wall_s": m["wall_s"], "realtime_factor": m["realtime_factor"],
         "controller_step_ms": {"median": float(np.median(step_ms)), "p99": float(np.percentile(step_ms, 99)),
@@ -50,6 +69,45 @@ def run(case: str, controller: str, preset: str, solver: str, rho_tol: float | N
     }
 
 
+def record_inputs(case: str, controller: str, preset: str, duration: float, af, fams) -> list:
+    """The (state, status) passed to every ``update`` of a closed-loop run of the shipped controller."""
+    ctl = make_controller(controller, preset, "active_set", None, af, fams)
+    inputs: list = []
+    update = ctl.update
+
+    def recording_update(x, status):
+        inputs.append((np.array(x, dtype=float), status))
+        return update(x, status)
+
+    ctl.update = recording_update  # type: ignore[method-assign]
+    run_closed_loop(load_scenario(case), ctl, af, duration_s=duration, controller_name=controller)
+    return inputs
+
+
+def _stats_us(seconds: np.ndarray) -> dict:
+    us = 1e6 * seconds
+    return {"median": float(np.median(us)), "mean": float(us.mean()), "p99": float(np.percentile(us, 99))}
+
+
+def replay(inputs: list, ctl: HoverController, thrash_mb: float) -> dict:
+    """Time each ``ctl.update`` of the recorded inputs; with thrash_mb > 0, dirty every cache line of a
+    thrash_mb array before each call."""
+    buf = np.zeros(max(1, int(thrash_mb * 2**20) // 8)) if thrash_mb > 0 else None
+    t = np.empty(len(inputs))
+    solve = np.zeros(len(inputs), dtype=bool)
+    perf = time.perf_counter
+    for k, (x, status) in enumerate(inputs):
+        if buf is not None:
+            buf[::8] += 1.0  # one write per 64-byte line
+        t0 = perf()
+        out = ctl.update(x, status)
+        t1 = perf()
+        t[k] = t1 - t0
+        solve[k] = out.solved or out.qp_status != "plan"
+    return {"thrash_mb": thrash_mb, "steps": len(inputs), "plan_step_us": _stats_us(t[~solve]),
+            "solve_step_us": _stats_us(t[solve]), "mean_step_us": float(1e6 * t.mean())}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", default="case3")
@@ -58,27 +116,48 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--compare", action="store_true",
                     help="also run PIQP-only and rebuild-every-solve variants for the ratio")
+    ap.add_argument("--thrash-mb", type=float, default=4.0, help="cache-thrashing array between replayed calls")
+    ap.add_argument("--no-replay", action="store_true", help="skip the per-call replay timing")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     af = load_airframe()
     fams = build_all_families(af)
     # Warm up numba and PIQP so compile time is not measured.
-    run(args.case, args.controller, args.preset, "active_set", None, 0.2, af, fams)
+    for compiled in (True, False):
+        run(args.case, args.controller, args.preset, "active_set", None, 0.2, af, fams, compiled)
     out = run(args.case, args.controller, args.preset, "active_set", None, args.duration, af, fams)
+    out["reference_implementation"] = run(args.case, args.controller, args.preset, "active_set", None,
+                                          args.duration, af, fams, compiled=False)
     if args.compare:
         out["variants"] = [
             run(args.case, args.controller, args.preset, "piqp", None, args.duration, af, fams),
             run(args.case, args.controller, args.preset, "piqp", 0.0, args.duration, af, fams),
         ]
+    if not args.no_replay:
+        inputs = record_inputs(args.case, args.controller, args.preset, args.duration, af, fams)
+        rows = []
+        for compiled in (True, False):
+            for mb in (0.0, args.thrash_mb):
+                ctl = make_controller(args.controller, args.preset, "active_set", None, af, fams, compiled)
+                replay(inputs[:200], ctl, 0.0)  # first calls: PIQP setup, pages of the factor pool
+                ctl = make_controller(args.controller, args.preset, "active_set", None, af, fams, compiled)
+                rows.append({"implementation": "compiled" if compiled else "reference", **replay(inputs, ctl, mb)})
+        out["update_per_call"] = rows
     if args.json:
         print(json.dumps(out))
-    else:
-        rows = [out] + out.get("variants", [])
-        for r in rows:
-            print(f"{r['case']} {r['controller']} solver={r['solver']:<10} rho_tol={r['rho_rebuild_tol']:<6g} "
-                  f"{r['sim_s']:.0f} s sim in {r['wall_s']:.2f} s = {r['realtime_factor']:.1f}x real time; "
-                  f"controller step median {r['controller_step_ms']['median']:.3f} ms p99 "
-                  f"{r['controller_step_ms']['p99']:.3f} ms; rmse sum {r['rmse_sum']:.4f}")
+        return 0
+    rows = [out, out["reference_implementation"]] + out.get("variants", [])
+    for r in rows:
+        print(f"{r['case']} {r['controller']} {r['implementation']:<9} solver={r['solver']:<10} "
+              f"rho_tol={r['rho_rebuild_tol']:<6g} {r['sim_s']:.0f} s sim in {r['wall_s']:.2f} s = "
+              f"{r['realtime_factor']:.1f}x real time; controller step median {r['controller_step_ms']['median']:.3f}"
+              f" ms p99 {r['controller_step_ms']['p99']:.3f} ms; QP step median {r['solve_step_ms']['median']:.3f} ms"
+              f" p99 {r['solve_step_ms']['p99']:.3f} ms; rmse sum {r['rmse_sum']:.10f}")
+    for r in out.get("update_per_call", []):
+        p, s = r["plan_step_us"], r["solve_step_us"]
+        print(f"update() alone, {r['implementation']:<9} thrash {r['thrash_mb']:g} MB: plan step median "
+              f"{p['median']:.1f} us (mean {p['mean']:.1f}), solve step median {s['median']:.1f} us (mean "
+              f"{s['mean']:.1f}, p99 {s['p99']:.0f}); mean per step {r['mean_step_us']:.1f} us")
     return 0
 
 

@@ -4,12 +4,16 @@ python bench/mpc.py [--json] [--case case3] [--preset paper] [--samples 300]
 
 1. Runs the case in the in-process loop and times every controller step that solves a QP (rho
    update, LPV interpolation, condensing when rho moved, solve): median and p99 in ms, for the
-   shipped configuration (active-set fast path + PIQP fallback, re-condense when rho moves > 1e-3)
-   and for PIQP on every QP with re-condensing every solve (the paper's literal loop).
+   shipped configuration (compiled step and QP kernel: active-set fast path + PIQP fallback,
+   re-condense when rho moves > 1e-3), for the same configuration in the reference implementation
+   (``compiled=False``: the numpy/scipy code the kernels replaced), and for PIQP on every QP with
+   re-condensing every solve (the paper's literal loop).
 2. Records a sample of the QPs of that run (H, c, bounds) and solves each with PIQP dense (our
-   setup/update path), our active-set path, and, through qpsolvers, PIQP sparse, OSQP, DAQP and
-   ProxQP: time per QP and the largest difference from our solution. Needs the `bench` extra
-   (`make bench` installs it).
+   setup/update path), our active-set kernel and its reference implementation, and, through
+   qpsolvers, PIQP sparse, OSQP, DAQP and ProxQP: time per QP and the largest difference from our
+   PIQP solution. Needs the `bench` extra (`make bench` installs it).
+3. Times ``CondensedMpc.set_model`` (condensing, eq. 7-9) at the paper's sizes: the structured kernel
+   and the dense reference.
 """
 
 from __future__ import annotations
@@ -35,29 +39,32 @@ from sitl.harness import run_closed_loop  # noqa: E402
 from sitl.scenario import load_scenario  # noqa: E402
 
 
-def _controller(af, fams, preset: str, solver: int, rho_tol: float | None) -> HoverController:
+def _controller(af, fams, preset: str, solver: int, rho_tol: float | None, compiled: bool = True) -> HoverController:
     v = load_preset(preset)
     v["MPC_SOLVER"] = float(solver)
     if rho_tol is not None:
         v["MPC_RHO_TOL"] = rho_tol
-    return HoverController(af, controller_config(v), fams)
+    return HoverController(af, controller_config(v), fams, compiled=compiled)
 
 
 def step_latency(af, fams, case: str, preset: str, solver: int, rho_tol: float | None, duration: float,
-                 record: list | None = None) -> dict:
-    ctl = _controller(af, fams, preset, solver, rho_tol)
+                 record: list | None = None, compiled: bool = True) -> dict:
+    ctl = _controller(af, fams, preset, solver, rho_tol, compiled)
     if record is not None:
-        orig = ctl.mpc.solve
+        # The compiled controller calls the MPC's checked-shape entry; the reference calls solve().
+        name = "_solve_compiled" if compiled else "solve"
+        orig = getattr(ctl.mpc, name)
 
         def recording_solve(dx, dx_ref, lb, ub):
             record.append((ctl.mpc.hessian.copy(), ctl.mpc.gradient(dx, dx_ref), np.tile(lb, ctl.mpc.config.horizon),
                            np.tile(ub, ctl.mpc.config.horizon)))
             return orig(dx, dx_ref, lb, ub)
 
-        ctl.mpc.solve = recording_solve  # type: ignore[method-assign]
+        setattr(ctl.mpc, name, recording_solve)
     res = run_closed_loop(load_scenario(case), ctl, af, duration_s=duration)
     ms = 1e3 * res.solve_s
-    return {"solver": "active_set+piqp" if solver == 1 else "piqp", "rho_rebuild_tol": ctl.config.rho_rebuild_tol,
+    return {"solver": "active_set+piqp" if solver == 1 else "piqp", "implementation": "compiled" if compiled
+            else "reference", "rho_rebuild_tol": ctl.config.rho_rebuild_tol,
             "solve_steps": int(ms.size), "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
             "max_ms": float(ms.max()), "active_set_solves": ctl.mpc.stats.active_set_solves,
             "piqp_solves": ctl.mpc.stats.piqp_solves, "qp_failures": ctl.counters.qp_failures}
@@ -70,28 +77,31 @@ def compare_solvers(qps: list, cfg) -> list[dict]:
     # Our PIQP dense path (setup once, update per solve), exactly as the controller uses it.
     t = []
     for H, c, xl, xu in qps:
-        ours._H = np.asfortranarray(H)
-        ours._h_changed = True
+        ours._set_hessian(H)
         t0 = time.perf_counter()
         sol = ours._solve_piqp(c, xl, xu)
         t.append(time.perf_counter() - t0)
         ref_x.append(sol.du.ravel())
     rows.append({"solver": "piqp dense (ours)", "median_ms": 1e3 * float(np.median(t)),
                  "p99_ms": 1e3 * float(np.percentile(t, 99)), "max_abs_diff": 0.0, "failures": ours.stats.failures})
-    fast = CondensedMpc(cfg)
-    t, diffs, fails = [], [], 0
-    for (H, c, xl, xu), xr in zip(qps, ref_x, strict=True):
-        fast._H = np.asfortranarray(H)
-        t0 = time.perf_counter()
-        x = fast._active_set(c, xl, xu)
-        t.append(time.perf_counter() - t0)
-        if x is None:
-            fails += 1
-        else:
-            diffs.append(np.max(np.abs(x - xr)))
-    rows.append({"solver": "active set + KKT check (ours)", "median_ms": 1e3 * float(np.median(t)),
-                 "p99_ms": 1e3 * float(np.percentile(t, 99)), "max_abs_diff": float(max(diffs, default=np.nan)),
-                 "not_accepted": fails})
+    # Our active set, kernel and reference. Each QP comes with a new H (the factors of the previous one
+    # are dropped, so every QP pays one factorization at least) and the previous sample's warm start.
+    for compiled, label in ((True, "active set + KKT check (ours, kernel)"),
+                            (False, "active set + KKT check (ours, reference)")):
+        fast = CondensedMpc(cfg, compiled=compiled)
+        t, diffs, fails = [], [], 0
+        for (H, c, xl, xu), xr in zip(qps, ref_x, strict=True):
+            fast._set_hessian(H)
+            t0 = time.perf_counter()
+            x = fast._active_set(c, xl, xu)
+            t.append(time.perf_counter() - t0)
+            if x is None:
+                fails += 1
+            else:
+                diffs.append(np.max(np.abs(x - xr)))
+        rows.append({"solver": label, "median_ms": 1e3 * float(np.median(t)),
+                     "p99_ms": 1e3 * float(np.percentile(t, 99)), "max_abs_diff": float(max(diffs, default=np.nan)),
+                     "not_accepted": fails})
     try:
         import qpsolvers
         from scipy.sparse import csc_matrix
@@ -121,6 +131,24 @@ def compare_solvers(qps: list, cfg) -> list[dict]:
     return rows
 
 
+def condensing_cost(af, fams, preset: str, repeats: int = 200) -> list[dict]:
+    """Wall time of one set_model at rho = 2.5 of motor 1's family, kernel and reference (median)."""
+    cfg = controller_config(load_preset(preset)).mpc
+    model = fams[1].evaluate(2.5)
+    rows = []
+    for compiled in (True, False):
+        mpc = CondensedMpc(cfg, compiled=compiled)
+        mpc.set_model(model.A, model.B)
+        t = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            mpc.set_model(model.A, model.B)
+            t.append(time.perf_counter() - t0)
+        rows.append({"implementation": "structured kernel" if compiled else "dense numpy reference",
+                     "median_us": 1e6 * float(np.median(t)), "p99_us": 1e6 * float(np.percentile(t, 99))})
+    return rows
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", default="case3")
@@ -131,20 +159,25 @@ def main() -> int:
     args = ap.parse_args()
     af = load_airframe()
     fams = build_all_families(af)
-    step_latency(af, fams, args.case, args.preset, 1, None, 0.2)  # warm up numba and PIQP
-    record: list = []
-    shipped = step_latency(af, fams, args.case, args.preset, 1, None, args.duration, record)
+    for compiled in (True, False):  # warm up numba and PIQP
+        step_latency(af, fams, args.case, args.preset, 1, None, 0.2, compiled=compiled)
+    shipped = step_latency(af, fams, args.case, args.preset, 1, None, args.duration)
+    record: list = []  # a separate run: the recording (a copy of H per solve) would be timed with the step
+    step_latency(af, fams, args.case, args.preset, 1, None, args.duration, record)
+    reference = step_latency(af, fams, args.case, args.preset, 1, None, args.duration, compiled=False)
     literal = step_latency(af, fams, args.case, args.preset, 0, 0.0, args.duration)
     idx = np.linspace(0, len(record) - 1, min(args.samples, len(record))).astype(int)
     qps = [record[i] for i in idx]
     cfg = controller_config(load_preset(args.preset)).mpc
     out = {"case": args.case, "preset": args.preset, "n_variables": int(qps[0][1].size),
-           "mpc_step": [shipped, literal], "solvers": compare_solvers(qps, cfg), "qps_compared": len(qps)}
+           "mpc_step": [shipped, reference, literal], "solvers": compare_solvers(qps, cfg), "qps_compared": len(qps),
+           "set_model": condensing_cost(af, fams, args.preset)}
     if args.json:
         print(json.dumps(out))
         return 0
     for r in out["mpc_step"]:
-        print(f"MPC step ({r['solver']}, rho tol {r['rho_rebuild_tol']:g}): median {r['median_ms']:.3f} ms, "
+        print(f"MPC step ({r['solver']}, {r['implementation']}, rho tol {r['rho_rebuild_tol']:g}): median "
+              f"{r['median_ms']:.3f} ms, "
               f"p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.3f} ms over {r['solve_steps']} solves")
     print(f"solvers on {len(qps)} recorded QPs ({out['n_variables']} variables):")
     for r in out["solvers"]:
@@ -153,6 +186,8 @@ def main() -> int:
         else:
             print(f"  {r['solver']:<32} median {r['median_ms']:.3f} ms  p99 {r['p99_ms']:.3f} ms  "
                   f"max |x - ours| {r['max_abs_diff']:.2e}")
+    for r in out["set_model"]:
+        print(f"set_model, {r['implementation']}: median {r['median_us']:.0f} us, p99 {r['p99_us']:.0f} us")
     return 0
 
 

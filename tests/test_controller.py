@@ -1,17 +1,19 @@
-"""Hover controller pieces: scheduler (eq. 3, 14), reference compensation (eq. 15), safe fallbacks."""
+"""Hover controller pieces: scheduler (eq. 3, 14), reference compensation (eq. 15), safe fallbacks, and the
+compiled control step against the reference numpy step."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from autopilot.config import PresetError, controller_config, load_preset
-from autopilot.controller import ControllerConfig, HoverController
+from autopilot.controller import ControllerConfig, ControlOutput, HoverController, _control_output
 from autopilot.mpc import MpcConfig
 from autopilot.reference import ReferenceCompensator, ReferenceConfig
-from autopilot.scheduler import FailureStatus, RhoScheduler
+from autopilot.scheduler import HEALTHY, FailureStatus, RhoScheduler
 from evtol.lpv import build_all_families
 from evtol.trim import trim
 
@@ -80,8 +82,9 @@ def test_reference_filter_is_first_order_with_a_0p2_s_time_constant():
     assert np.all(out[[0, 1, 6, 7, 8, 9, 10, 11]] == 0.0)
 
 
-def test_controller_holds_healthy_trim_exactly_at_equilibrium(airframe, families):
-    ctl = HoverController(airframe, ControllerConfig(), families)
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "reference"])
+def test_controller_holds_healthy_trim_exactly_at_equilibrium(airframe, families, compiled):
+    ctl = HoverController(airframe, ControllerConfig(), families, compiled=compiled)
     t = trim(airframe, None, 1.0)
     for _ in range(10):
         out = ctl.update(t.x0)
@@ -89,8 +92,9 @@ def test_controller_holds_healthy_trim_exactly_at_equilibrium(airframe, families
     assert ctl.counters.solves == 3  # Nc = 4: solves at steps 0, 4, 8
 
 
-def test_nan_measurement_gives_the_clipped_trim_input_and_is_counted(airframe, families):
-    ctl = HoverController(airframe, ControllerConfig(), families)
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "reference"])
+def test_nan_measurement_gives_the_clipped_trim_input_and_is_counted(airframe, families, compiled):
+    ctl = HoverController(airframe, ControllerConfig(), families, compiled=compiled)
     x = trim(airframe, 1, 0.33).x0.copy()
     x[3] = np.nan
     out = ctl.update(x, FailureStatus(1, 0.33))
@@ -99,9 +103,10 @@ def test_nan_measurement_gives_the_clipped_trim_input_and_is_counted(airframe, f
     assert ctl.counters.bad_measurements == 1
 
 
-def test_failed_qp_falls_back_to_a_finite_command_within_limits(airframe, families):
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "reference"])
+def test_failed_qp_falls_back_to_a_finite_command_within_limits(airframe, families, compiled):
     cfg = ControllerConfig(mpc=MpcConfig(solver="piqp", max_iter=1))
-    ctl = HoverController(airframe, cfg, families)
+    ctl = HoverController(airframe, cfg, families, compiled=compiled)
     x = trim(airframe, None, 1.0).x0.copy()
     x[3] = math.radians(-2.9)
     outs = [ctl.update(x) for _ in range(8)]
@@ -111,8 +116,9 @@ def test_failed_qp_falls_back_to_a_finite_command_within_limits(airframe, famili
         assert np.all(np.isfinite(o.u)) and np.all(o.u >= 0) and np.all(o.u <= o.u_max + 1e-12)
 
 
-def test_status_change_forces_an_immediate_resolve(airframe, families):
-    ctl = HoverController(airframe, ControllerConfig(), families)
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "reference"])
+def test_status_change_forces_an_immediate_resolve(airframe, families, compiled):
+    ctl = HoverController(airframe, ControllerConfig(), families, compiled=compiled)
     x = trim(airframe, None, 1.0).x0
     ctl.update(x)
     out = ctl.update(x, FailureStatus(1, 0.33))
@@ -127,3 +133,145 @@ def test_presets_load_and_unknown_preset_is_refused():
     assert controller_config({**paper, "MPC_MODE": 1}).mpc.adaptive is False
     with pytest.raises(PresetError):
         load_preset("nope")
+
+
+# ---- the compiled step against the reference step -------------------------------------------------------
+
+
+def _seeded_session(airframe, n_steps: int, seed: int):
+    """Inputs of a seeded session: (x (18,), status, event) per step. The state random-walks around the
+    trim of the current status (rates, speeds, angles, position, rotor speeds, the failed rotor far
+    enough below its power-limited speed for rho to hit the cap); the status changes every ~150 steps
+    (healthy, motor 1 at 33%, motor 4 at 66%, motor 2 at 0%: rho up to 4, the grid's end) and is passed
+    as a fresh but equal object as often as not; a few measurements have a NaN or an inf; events are
+    set_hold and reset calls."""
+    rng = np.random.default_rng(seed)
+    statuses = [HEALTHY, FailureStatus(1, 0.33), FailureStatus(4, 0.66), FailureStatus(2, 0.0)]
+    trims = {st: trim(airframe, st.motor, st.power_fraction) for st in statuses}
+    k_status = 0
+    x = trims[statuses[0]].x0.copy()
+    for k in range(n_steps):
+        if k > 0 and k % 150 == 0:
+            k_status = (k_status + 1) % len(statuses)
+            x = trims[statuses[k_status]].x0.copy()
+        st = statuses[k_status]
+        x[0:3] += rng.normal(size=3) * 0.004
+        x[3:6] += rng.normal(size=3) * 0.002
+        x[6:9] += rng.normal(size=3) * 0.001
+        x[9:12] += rng.normal(size=3) * 0.004
+        x[12:18] += rng.normal(size=6) * 0.5
+        if st.motor is not None and rng.random() < 0.2:
+            x[11 + st.motor] -= 15.0  # below n_f: rho capped at 1 + 3 (1 - r)
+        xs = x.copy()
+        if rng.random() < 0.01:
+            xs[rng.integers(18)] = np.nan if rng.random() < 0.5 else np.inf
+        event = None
+        if k % 97 == 40:
+            event = ("hold", tuple(rng.normal(size=4) * 0.5))
+        elif k == 333:
+            event = ("reset", ())
+        yield xs, (st if rng.random() < 0.5 else dataclasses.replace(st)), event
+
+
+def _assert_same_output(a: ControlOutput, b: ControlOutput) -> None:
+    # Everything before the QP is bit-identical; u carries the QP optimum's rounding.
+    assert (a.rho, a.rho_clamped, a.solved, a.fallback, a.qp_status) == (b.rho, b.rho_clamped, b.solved,
+                                                                          b.fallback, b.qp_status)
+    for name in ("u_max", "u0", "dx_ref"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.u.shape == b.u.shape == (6,) and a.dx_ref.shape == (18,)
+    np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-9)
+    assert np.all(np.isfinite(a.u)) and np.all(a.u >= 0.0) and np.all(a.u <= a.u_max)
+
+
+@pytest.mark.parametrize("preset, mode", [("paper", 0.0), ("paper", 1.0), ("calibrated", 0.0)],
+                         ids=["paper_adaptive", "paper_conventional", "calibrated_adaptive"])
+def test_compiled_step_matches_the_reference_step_over_a_seeded_session(airframe, families, preset, mode):
+    values = load_preset(preset)
+    values["MPC_MODE"] = mode
+    cfg = controller_config(values)
+    fast = HoverController(airframe, cfg, families)
+    ref = HoverController(airframe, cfg, families, compiled=False)
+    assert fast.compiled and not ref.compiled and fast.mpc.compiled and not ref.mpc.compiled
+    for x, status, event in _seeded_session(airframe, 1200, seed=int(7 + mode)):
+        for ctl in (fast, ref):
+            if event is not None and event[0] == "hold":
+                ctl.set_hold(*event[1])
+            elif event is not None:
+                ctl.reset()
+        _assert_same_output(fast.update(x, status), ref.update(x.copy(), status))
+    assert dataclasses.asdict(fast.counters) == dataclasses.asdict(ref.counters)
+    assert dataclasses.asdict(fast.mpc.stats) == dataclasses.asdict(ref.mpc.stats)
+    c = fast.counters
+    assert c.bad_measurements > 0 and c.rebuilds > 4 and c.solves > 250, c
+    assert fast.mpc.stats.active_set_solves > 0
+
+
+def test_compiled_step_matches_the_reference_on_a_recorded_case3_closed_loop(airframe, families):
+    """Case 3 (motor 1 at 33%, gust) for 2 s in the in-process harness with the reference controller,
+    its (state, status) inputs recorded; the compiled controller, fed the same inputs, gives the same
+    outputs step by step."""
+    from sitl.harness import run_closed_loop
+    from sitl.scenario import load_scenario
+
+    cfg = controller_config(load_preset("paper"))
+    ref = HoverController(airframe, cfg, families, compiled=False)
+    record: list = []
+    outputs: list = []
+    ref_update = ref.update
+
+    def recording_update(x, status):
+        out = ref_update(x, status)
+        record.append((np.array(x, dtype=float), status))
+        outputs.append(out)
+        return out
+
+    ref.update = recording_update  # type: ignore[method-assign]
+    run_closed_loop(load_scenario("case3"), ref, airframe, duration_s=2.0)
+    fast = HoverController(airframe, cfg, families)
+    for (x, status), out in zip(record, outputs, strict=True):
+        _assert_same_output(fast.update(x, status), out)
+    assert dataclasses.asdict(fast.counters) == dataclasses.asdict(ref.counters)
+    assert fast.counters.rebuilds > 10 and fast.mpc.stats.active_set_solves == fast.counters.solves
+
+
+def test_compiled_step_takes_read_only_and_strided_states_and_refuses_a_wrong_shape(airframe, families):
+    x = trim(airframe, 1, 0.33).x0
+    st = FailureStatus(1, 0.33)
+    strided = np.zeros(36)
+    strided[::2] = x
+    ro = x.copy()
+    ro.setflags(write=False)
+    outs = []
+    for xin in (ro, strided[::2], x.tolist()):
+        ctl = HoverController(airframe, ControllerConfig(), families)
+        outs.append(ctl.update(xin, st))
+    for o in outs[1:]:
+        _assert_same_output(o, outs[0])
+    with pytest.raises(ValueError, match="shape"):
+        HoverController(airframe, ControllerConfig(), families).update(np.zeros(19), st)
+
+
+def test_fast_control_output_constructor_builds_the_same_frozen_dataclass():
+    v = np.arange(6.0)
+    args = (v, v + 1, v + 2, 2.5, True, np.zeros(18), True, False, "ACTIVE_SET_KKT")
+    a, b = _control_output(*args), ControlOutput(*args)
+    assert type(a) is ControlOutput and repr(a) == repr(b)
+    assert [f.name for f in dataclasses.fields(a)] == list(vars(a))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        a.rho = 1.0  # type: ignore[misc]
+
+
+def test_set_hold_moves_x0_and_refuses_non_finite_points_even_when_repeated(airframe, families):
+    x = trim(airframe, None, 1.0).x0.copy()
+    x[9:12] = (1.0, 2.0, 3.0)
+    ctl = HoverController(airframe, ControllerConfig(), families)
+    ctl.set_hold(1.0, 2.0, 3.0, 0.0)
+    ctl.set_hold(1.0, 2.0, 3.0, 0.0)  # unchanged: the fast return
+    out = ctl.update(x)
+    assert out.u == pytest.approx(trim(airframe, None, 1.0).u0, abs=1e-6)
+    for _ in range(2):
+        with pytest.raises(ValueError, match="finite"):
+            ctl.set_hold(math.nan, 2.0, 3.0, 0.0)
+    ctl.set_hold(0.0, 0.0, 0.0, 0.0)
+    assert ctl.update(x).dx_ref[2] != 0.0  # 3 m above the hold point: a vertical-speed reference

@@ -1,12 +1,15 @@
-"""The condensed MPC (eq. 5-9): construction, solvers, and the LQR oracle."""
+"""The condensed MPC (eq. 5-9): construction, solvers, the compiled path against the reference, and the LQR oracle."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
 from scipy.linalg import solve_discrete_are
 
-from autopilot.mpc import CondensedMpc, MpcConfig
+import autopilot.mpc as mpc_module
+from autopilot.mpc import CondensedMpc, MpcConfig, MpcSolution
 from evtol.lpv import build_family
 
 
@@ -31,9 +34,10 @@ def _naive_qp(A, B, q, r, N, dx, ref):
     return H, c
 
 
-def test_condensed_hessian_and_gradient_match_the_literal_eq_8_construction(model):
+@pytest.mark.parametrize("compiled", [True, False], ids=["structured_kernel", "reference"])
+def test_condensed_hessian_and_gradient_match_the_literal_eq_8_construction(model, compiled):
     cfg = MpcConfig(horizon=8)
-    mpc = CondensedMpc(cfg)
+    mpc = CondensedMpc(cfg, compiled=compiled)
     mpc.set_model(model.A, model.B)
     rng = np.random.default_rng(3)
     dx = rng.normal(size=18) * 0.1
@@ -42,11 +46,140 @@ def test_condensed_hessian_and_gradient_match_the_literal_eq_8_construction(mode
     H, c = _naive_qp(model.A, model.B, np.array(cfg.q_diag), np.array(cfg.r_diag), cfg.horizon, dx, ref)
     np.testing.assert_allclose(mpc.hessian, H, rtol=1e-10, atol=1e-12 * np.abs(H).max())
     np.testing.assert_allclose(mpc.gradient(dx, ref), c, rtol=1e-9, atol=1e-12 * np.abs(c).max())
+    assert np.array_equal(mpc.hessian, mpc.hessian.T), "H must be exactly symmetric (Cholesky, PIQP)"
 
 
-def test_active_set_fast_path_returns_the_piqp_optimum_with_active_bounds(model, airframe):
+@pytest.mark.parametrize("q_diag", [MpcConfig().q_diag, (0.0,) * 4 + (5.0,) + (0.0,) * 11 + (2.0, 0.0)],
+                         ids=["table4", "two_weighted_states"])
+def test_structured_condensing_kernel_matches_the_dense_reference_to_rounding(model, q_diag):
+    cfg = MpcConfig(q_diag=q_diag, horizon=13, control_horizon=3)
+    fast, ref = CondensedMpc(cfg), CondensedMpc(cfg, compiled=False)
+    fast.set_model(model.A, model.B)
+    ref.set_model(model.A, model.B)
+    np.testing.assert_allclose(fast.hessian, ref.hessian, rtol=0, atol=1e-14 * np.abs(ref.hessian).max())
+    rng = np.random.default_rng(11)
+    dx, dx_ref = rng.normal(size=18), rng.normal(size=18)
+    c_ref = ref.gradient(dx, dx_ref)
+    np.testing.assert_allclose(fast.gradient(dx, dx_ref), c_ref, rtol=0, atol=1e-14 * np.abs(c_ref).max())
+
+
+def _seeded_qps(model, u_cap, n, seed):
+    """(dx, dx_ref, du_lb, du_ub) of eq. (9) around the model's trim: rate and speed errors large enough
+    to saturate inputs, limits anywhere from 30% to 100% of the torque cap (many active bounds)."""
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        dx = np.zeros(18)
+        dx[0:2] = rng.normal(size=2) * 0.1
+        dx[2] = rng.normal() * 0.1
+        dx[3:6] = rng.normal(size=3) * 0.05
+        dx[6:9] = rng.normal(size=3) * 0.01
+        dx_ref = np.zeros(18)
+        dx_ref[2:6] = rng.normal(size=4) * 0.01
+        u_max = u_cap * rng.uniform(0.3, 1.0, 6)
+        yield dx, dx_ref, -model.u0, u_max - model.u0
+
+
+def _assert_same_solution(a: MpcSolution, b: MpcSolution) -> None:
+    assert (a.ok, a.status, a.iterations) == (b.ok, b.status, b.iterations)
+    assert a.du.shape == b.du.shape
+    np.testing.assert_allclose(a.du, b.du, rtol=0, atol=1e-11 * (1.0 + np.abs(b.du).max()))
+
+
+@pytest.mark.parametrize("cfg", [MpcConfig(), MpcConfig(active_set_max_iter=1), MpcConfig(solver="piqp")],
+                         ids=["active_set", "active_set_1_iteration_then_piqp", "piqp_only"])
+def test_compiled_solve_matches_the_reference_solve_on_seeded_qps(airframe, cfg):
+    """The kernel path (gradient, bounds, checks, active set with pooled factors) against the numpy/scipy
+    reference, QP after QP with the warm start carried over: same status, same counters, same warm start,
+    the same optimum to rounding; PIQP gets the same data when the active set does not settle."""
+    from evtol.lpv import build_family
+
+    fam = build_family(airframe, 1)
+    fast, ref = CondensedMpc(cfg), CondensedMpc(cfg, compiled=False)
+    for rho in (1.0, 2.6, 3.0, 4.0):  # each set_model must drop the factors of the previous H
+        m = fam.evaluate(rho)
+        fast.set_model(m.A, m.B)
+        ref.set_model(m.A, m.B)
+        for dx, dx_ref, lb, ub in _seeded_qps(m, airframe.torque_cap_input_rad_s2, 40, seed=int(10 * rho)):
+            _assert_same_solution(fast.solve(dx, dx_ref, lb, ub), ref.solve(dx, dx_ref, lb, ub))
+            assert np.array_equal(fast._guess_lower, ref._guess_lower)
+            assert np.array_equal(fast._guess_upper, ref._guess_upper)
+    assert dataclasses.asdict(fast.stats) == dataclasses.asdict(ref.stats)
+    if cfg.solver == "active_set" and cfg.active_set_max_iter > 1:
+        assert fast.stats.active_set_solves > 0
+    if cfg.active_set_max_iter == 1 or cfg.solver == "piqp":
+        assert fast.stats.piqp_solves > 0
+
+
+def test_compiled_active_set_with_a_two_slot_factor_pool_evicts_and_stays_exact(airframe, monkeypatch):
+    """A pool smaller than the number of free sets in play: factors are evicted (FIFO) and recomputed,
+    and the answers stay those of the reference (whose dict cache keeps 32)."""
+    from evtol.lpv import build_family
+
+    monkeypatch.setattr(mpc_module, "CHOL_CACHE_SIZE", 2)
+    fast, ref = CondensedMpc(MpcConfig()), CondensedMpc(MpcConfig(), compiled=False)
+    assert fast._pool.shape[0] == 2
+    m = build_family(airframe, 4).evaluate(1.7)
+    fast.set_model(m.A, m.B)
+    ref.set_model(m.A, m.B)
+    for dx, dx_ref, lb, ub in _seeded_qps(m, airframe.torque_cap_input_rad_s2, 60, seed=5):
+        _assert_same_solution(fast.solve(dx, dx_ref, lb, ub), ref.solve(dx, dx_ref, lb, ub))
+    assert fast._ints[mpc_module._I_POOL + 1] > 2, "more factorizations than slots: eviction exercised"
+    assert fast._ints[mpc_module._I_POOL] == 2
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "reference"])
+def test_non_finite_or_crossed_bounds_are_refused_by_both_paths(model, compiled):
+    mpc = CondensedMpc(MpcConfig(), compiled=compiled)
+    mpc.set_model(model.A, model.B)
+    lb, ub = -model.u0, 200.0 - model.u0
+    bad_ub = ub.copy()
+    bad_ub[2] = np.inf
+    crossed = lb.copy()
+    crossed[5] = ub[5] + 1.0
+    assert mpc.solve(np.zeros(18), np.zeros(18), lb, bad_ub).status == "non-finite problem data"
+    assert mpc.solve(np.zeros(18), np.zeros(18), crossed, ub).status == "infeasible bounds"
+    sol = mpc.solve(np.zeros(18), np.full(18, np.nan), lb, ub)
+    assert not sol.ok and sol.status == "non-finite problem data" and np.all(sol.du == 0.0)
+    assert mpc.stats.failures == 3 and mpc.stats.solves == 3
+    assert mpc.stats.active_set_solves == 0 and mpc.stats.piqp_solves == 0
+    A = model.A.copy()
+    A[3, 4] = np.nan  # a broken model: non-finite H, F
+    mpc.set_model(A, model.B)
+    dx = np.zeros(18)
+    dx[3] = 0.01
+    sol = mpc.solve(dx, np.zeros(18), lb, ub)
+    assert not sol.ok and sol.status == "non-finite problem data" and np.all(np.isfinite(sol.du))
+
+
+def test_compiled_solve_takes_strided_and_read_only_vectors_and_refuses_wrong_shapes(model):
+    mpc = CondensedMpc(MpcConfig())
+    mpc.set_model(model.A, model.B)
+    dx = np.zeros(36)[::2]  # strided
+    dx[3] = 0.01
+    lb = -model.u0.copy()
+    lb.setflags(write=False)
+    a = mpc.solve(dx, np.zeros(18), lb, 200.0 - model.u0)
+    b = mpc.solve(np.ascontiguousarray(dx), np.zeros(18), -model.u0, 200.0 - model.u0)
+    _assert_same_solution(a, b)
+    with pytest.raises(ValueError, match="shape"):
+        mpc.solve(np.zeros(17), np.zeros(18), lb, 200.0 - model.u0)
+    with pytest.raises(ValueError, match="shape"):
+        mpc.solve(np.zeros(18), np.zeros(18), lb[:5], 200.0 - model.u0)
+
+
+def test_fast_mpc_solution_constructor_builds_the_same_frozen_dataclass():
+    du = np.zeros((2, 6))
+    a = mpc_module._mpc_solution(du, True, "ACTIVE_SET_KKT", 0)
+    b = MpcSolution(du=du, ok=True, status="ACTIVE_SET_KKT", iterations=0)
+    assert type(a) is MpcSolution and repr(a) == repr(b) and vars(a).keys() == vars(b).keys()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        a.ok = False  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "reference"])
+def test_active_set_fast_path_returns_the_piqp_optimum_with_active_bounds(model, airframe, compiled):
     rng = np.random.default_rng(7)
-    fast = CondensedMpc(MpcConfig(solver="active_set"))
+    fast = CondensedMpc(MpcConfig(solver="active_set"), compiled=compiled)
     ref_solver = CondensedMpc(MpcConfig(solver="piqp", eps_abs=1e-10, eps_rel=1e-10, max_iter=200))
     for m in (fast, ref_solver):
         m.set_model(model.A, model.B)
