@@ -250,32 +250,36 @@ class PlantProcess:
                 resend_at = time.perf_counter() + RESEND_AFTER_S
             timeout = 0.02 if deadline is None else max(0.0, deadline - time.perf_counter())
             frames = self.busy_poll.wait(self._poll_commands, self.bus.recv_batch, timeout)
-            for f in frames:
-                d = self.codec.decode(f)
-                if not isinstance(d, EscCommand):
-                    if d is None:
-                        self.counters.frames_rejected += 1
-                    continue
-                ev = self.tracker.observe(d.esc, d.step)
-                self.counters.commands_received += 1
-                if ev.name == "DUPLICATE":
-                    self.counters.commands_duplicate += 1
-                elif ev.name == "OUT_OF_ORDER":
-                    self.counters.commands_out_of_order += 1
-                if d.step == k % (1 << 32):
-                    if d.esc in got:
-                        continue
-                    got[d.esc] = d.u_rad_s2 if d.armed else 0.0
-                elif (d.step - k) % (1 << 32) < (1 << 31):  # early: keep for its own step
-                    self._pending.setdefault(k + (d.step - k) % (1 << 32), {})[d.esc] = d.u_rad_s2
-                else:
-                    self.counters.commands_late += 1
+            self._sort_commands(frames, k, got)
             self._handle_hil()
             if deadline is not None and time.perf_counter() >= deadline and len(got) < 6:
-                self._pending[k] = got
-                return None
+                return None  # a miss: the plant holds the previous commands; this step's stragglers count late
         u = np.array([got[i] for i in range(1, 7)])
         return u
+
+    def _sort_commands(self, frames: list, k: int, got: dict[int, float]) -> None:
+        """Decode and count command frames: step k's go into ``got`` (ESC -> u, 0 if disarmed), later
+        steps' are kept for their own step, older ones are counted late; anything else is rejected."""
+        for f in frames:
+            d = self.codec.decode(f)
+            if not isinstance(d, EscCommand):
+                if d is None:
+                    self.counters.frames_rejected += 1
+                continue
+            ev = self.tracker.observe(d.esc, d.step)
+            self.counters.commands_received += 1
+            if ev.name == "DUPLICATE":
+                self.counters.commands_duplicate += 1
+            elif ev.name == "OUT_OF_ORDER":
+                self.counters.commands_out_of_order += 1
+            u = d.u_rad_s2 if d.armed else 0.0
+            if d.step == k % (1 << 32):
+                if d.esc not in got:
+                    got[d.esc] = u
+            elif (d.step - k) % (1 << 32) < (1 << 31):  # early: keep for its own step
+                self._pending.setdefault(k + (d.step - k) % (1 << 32), {})[d.esc] = u
+            else:
+                self.counters.commands_late += 1
 
     def record(self, t_s: float, x: np.ndarray, u: np.ndarray) -> None:
         """Log the step just taken: its start time and state x (18,), the command u (6,), the true
@@ -327,7 +331,9 @@ class PlantProcess:
             elif not o.lockstep:
                 target = wall0 + (self.plant.t_s - sim0) / o.speed_factor
                 while (now := time.perf_counter()) < target:
-                    self.bus.recv_batch(0.0)
+                    # late commands of the step just taken arrive here: counted, not silently dropped
+                    k_next = self.plant.k
+                    self._sort_commands(self.bus.recv_batch(0.0), k_next, self._pending.setdefault(k_next, {}))
                     time.sleep(min(target - now, 0.0002))
         wall = time.perf_counter() - wall0
         self.finish(wall)

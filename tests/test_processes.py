@@ -195,3 +195,22 @@ def test_bad_input_on_both_links_is_counted_and_dropped(tmp_path):
     assert link["commands_out_of_order"] + link["commands_late"] + link["commands_duplicate"] >= 100
     assert m["recovered"]
     assert math.isfinite(m["rmse"]["sum"])
+
+
+def test_free_running_plant_counts_every_command_and_holds_on_a_miss(tmp_path):
+    """--no-lockstep: the plant steps on the wall clock whatever the autopilot does; every command
+    frame that comes is either used for its step or counted (late, duplicate), never lost silently."""
+    metrics_path = tmp_path / "m.json"
+    with stack() as st:
+        plant = st.plant("--air-start", "20", "--duration", "1.5", "--no-lockstep", "--metrics-json",
+                         str(metrics_path), log=tmp_path / "plant.log")
+        st.autopilot("--reconnect-timeout", "2", log=tmp_path / "ap.log")
+        assert wait(plant, 120) == 0, (tmp_path / "plant.log").read_text()[-2000:]
+    link = json.loads(metrics_path.read_text())["link"]
+    steps, misses = link["steps"], link["deadline_misses"]
+    assert steps == 1500 and not link["lockstep"]
+    assert 0 <= misses < steps and link["jitter_us"]["median"] >= 0.0
+    used = link["commands_received"] - link["commands_late"] - link["commands_duplicate"]
+    assert 6 * (steps - misses) <= used <= 6 * steps
+    assert link["commands_late"] <= 6 * misses + 6  # only a missed step's frames can come late
+    assert link["wall_s"] == pytest.approx(1.5, abs=0.5)  # paced at 1 kHz of wall clock
