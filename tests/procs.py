@@ -42,9 +42,13 @@ class Stack:
     procs: list[subprocess.Popen] = field(default_factory=list)
 
     def start(self, module: str, *args: str, log: Path | None = None) -> subprocess.Popen:
+        return self.spawn([sys.executable, "-m", module, *args], log=log)
+
+    def spawn(self, argv: list[str], log: Path | None = None) -> subprocess.Popen:
+        """Start any command in its own session (stopped with the stack), output to ``log`` or nowhere."""
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         out = open(log, "w") if log is not None else subprocess.DEVNULL  # noqa: SIM115
-        p = subprocess.Popen([sys.executable, "-m", module, *args], cwd=REPO, env=env, stdout=out,
+        p = subprocess.Popen(argv, cwd=REPO, env=env, stdout=out,
                              stderr=subprocess.STDOUT if log is not None else subprocess.DEVNULL,
                              start_new_session=True)
         self.procs.append(p)
