@@ -35,6 +35,9 @@ bench: $(STAMP)
 	$(VPY) bench/integrators.py --json
 	$(VPY) bench/closed_loop.py --json
 	$(VPY) bench/mpc.py --json
+	$(VPY) bench/can_bus.py --json
+	$(VPY) bench/two_process.py --json
+	$(VPY) bench/step_profile.py --json
 
 # Reproduce the paper's experiments: writes docs/results.md and docs/figures/*.png.
 report: $(STAMP)
