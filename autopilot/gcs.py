@@ -1109,7 +1109,9 @@ class GcsEndpoint:
         propulsion = s.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | s.MAV_SYS_STATUS_SENSOR_PROPULSION
         present = sensors | control | propulsion | s.MAV_SYS_STATUS_PREARM_CHECK
         enabled = sensors | s.MAV_SYS_STATUS_PREARM_CHECK | ((control | propulsion) if tel.armed else 0)
-        health = sensors | control
+        # GEOFENCE: no fence, so never breached. Its health bit alone (not present, not enabled) says so, as
+        # ArduPilot does; without it MAVProxy's fence module reports "fence breach" on connecting.
+        health = sensors | control | s.MAV_SYS_STATUS_GEOFENCE
         if tel.detected_failure is None:
             health |= propulsion
         if tel.prearm_ok:

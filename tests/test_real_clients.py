@@ -288,6 +288,7 @@ def test_mavproxy_connects_shows_and_sets_params_arms_takes_off_and_changes_mode
             at = mp.send("long MAV_CMD_DO_SET_MODE 1 6")                 # OFFBOARD: not ours, refused
             mp.expect(r"DO_SET_MODE: DENIED", 20, at)
             assert mon.holds(lambda m: m.armed() and m.mode() == "LOITER")
+            assert mp.find(r"fence breach") is None  # SYS_STATUS says the (absent) fence is not breached
         finally:
             if mp is not None:
                 mp.close()
