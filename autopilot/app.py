@@ -153,6 +153,7 @@ class Autopilot:
         self._lost_since: float | None = None
         self._sel: tuple[selectors.BaseSelector, selectors.BaseSelector] | None = None  # (HIL, CAN)
         self.busy_poll = BusyPoll(opts.busy_poll_s)
+        self._u_wire_max = self.codec.signal_range(EscCommand, "u_rad_s2")[1]
         self._last_poll_wall = 0.0
         self._gcs_clock = 0.0
         self._gcs_sim_ref = 0.0
@@ -362,12 +363,13 @@ class Autopilot:
         self.on_poll(self._gcs_clock)
 
     def _send(self, k: int, u: np.ndarray) -> np.ndarray:
-        """The six ESC commands of step k (finite, never negative); returns what was sent (6,)."""
-        u = np.nan_to_num(np.asarray(u, dtype=float), nan=0.0, posinf=0.0, neginf=0.0)
-        np.maximum(u, 0.0, out=u)
+        """The six ESC commands of step k (finite, never negative: NaN, inf and negatives go out as 0,
+        values above the wire range as its maximum); returns what was sent (6,)."""
+        hi = self._u_wire_max
+        sent = [(v if v < hi else hi) if 0.0 < v < math.inf else 0.0 for v in np.asarray(u, dtype=float).tolist()]
         enc = self.codec.encode
-        self.can.send_batch([enc(EscCommand(i, ui, k)) for i, ui in enumerate(u.tolist(), 1)])
-        return u
+        self.can.send_batch([enc(EscCommand(i, v, k)) for i, v in enumerate(sent, 1)])
+        return np.array(sent)
 
     def run(self, max_wall_s: float = math.inf) -> int:
         wall0 = time.monotonic()

@@ -214,14 +214,14 @@ class PlantProcess:
         noise = pl.config.esc_speed_noise_rad_s
         if noise > 0:
             n_now = n_now + pl.rng.normal(0.0, noise, 6)
-        frames = []
-        for i in range(6):
-            frames.append(self.codec.encode(EscStatus(i + 1, float(n_now[i]), float(telem.power_W[i]),
-                                                      int(telem.flags[i]), k)))
+        enc = self.codec.encode
+        power = telem.power_W.tolist()
+        frames = [enc(EscStatus(i, n_i, p_i, f_i, k))
+                  for i, n_i, p_i, f_i in zip(range(1, 7), n_now.tolist(), power, telem.flags.tolist(), strict=True)]
         if k % ELECTRICAL_EVERY == 0:
             for i in range(6):
-                p_w = float(telem.power_W[i])
-                frames.append(self.codec.encode(EscElectrical(
+                p_w = power[i]
+                frames.append(enc(EscElectrical(
                     i + 1, BUS_VOLTAGE_V, p_w / BUS_VOLTAGE_V, 25.0 + 15.0 * max(p_w, 0.0) / self._ph, k)))
         # ESC statuses first, HIL last: the autopilot waits on its HIL socket, so it wakes once per step
         # with the whole step already in (see autopilot.app.Autopilot._wait).
