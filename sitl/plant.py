@@ -40,7 +40,7 @@ import numpy as np
 from evtol.airframe import AirframeError, load_airframe
 from evtol.cli import CliError, Parser, int_in, run_cli
 from evtol.wire import hil
-from evtol.wire.busy_poll import DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
+from evtol.wire.busy_poll import PLANT_DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
 from evtol.wire.busy_poll import BusyPoll
 from evtol.wire.can_tcp import DEFAULT_PORT as CAN_PORT
 from evtol.wire.can_tcp import TcpCanHub
@@ -99,7 +99,10 @@ class PlantProcess:
         self.opts = opts
         self.af = plant.af
         self.codec = MotorBusCodec()
-        self.busy_poll = BusyPoll(opts.busy_poll_s)
+        # Busy polling only where it buys speed: lockstep as fast as possible. Paced, the plant has slack
+        # every step and polling would only burn a core (measured: +26% of a core at --speed-factor 1).
+        as_fast_as_possible = opts.lockstep and math.isinf(opts.speed_factor)
+        self.busy_poll = BusyPoll(opts.busy_poll_s if as_fast_as_possible else 0.0)
         self.tracker = StepTracker()
         self.counters = PlantCounters()
         self.hub = TcpCanHub(opts.host, opts.can_port)
@@ -351,6 +354,8 @@ class PlantProcess:
             "hil_bad_data": c.hil_bad_data + (self.link.stats.bad_data if self.link else 0),
             "autopilot_disconnects": c.autopilot_disconnects, "resends": c.resends, "injections": c.injections,
             "injection_log": c.injection_log,
+            "busy_poll": {"budget_us": round(self.busy_poll.budget_s * 1e6), "hits": self.busy_poll.stats.hits,
+                          "misses": self.busy_poll.stats.misses, "blocked": self.busy_poll.stats.blocked},
         }
         if c.jitter_us:
             j = np.abs(np.asarray(c.jitter_us))
@@ -438,8 +443,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="seconds to wait for the autopilot (default: as long as it takes, like PX4 SITL)")
     ap.add_argument("--busy-poll-us", type=int_in("--busy-poll-us", 0, 999_999),
                     default=round(DEFAULT_BUSY_POLL_S * 1e6), metavar="US",
-                    help="poll for the commands this long before blocking, while that pays off "
-                    "(0: always block; default %(default)s; docs/performance.md)")
+                    help="lockstep at --speed-factor max: poll for the commands this long before blocking, "
+                    "while that pays off (0: always block; default %(default)s; docs/performance.md)")
     ap.add_argument("--quiet", action="store_true")
     return ap
 

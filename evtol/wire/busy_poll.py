@@ -34,8 +34,12 @@ from typing import TypeVar
 
 T = TypeVar("T")
 
-#: Default budget of one busy poll, s (``--busy-poll-us`` of the plant and of the autopilot).
+#: Default budget of one busy poll, s (the autopilot's ``--busy-poll-us``): the plant's step is shorter,
+#: and under real-time pacing the autopilot's wait (~0.7-1 ms) is longer, so polling stays off there.
 DEFAULT_BUDGET_S = 500e-6
+#: The plant's default (its ``--busy-poll-us``): it waits for the autopilot, whose QP steps take longer
+#: (a 500 us budget missed on 6% of the steps of case 3, 1000 us on 0.8%).
+PLANT_DEFAULT_BUDGET_S = 1000e-6
 #: While polling is off, every this many waits probe with one poll.
 DEFAULT_BACKOFF = 100
 #: Weight of the newest outcome in the score.
