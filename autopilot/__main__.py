@@ -27,7 +27,7 @@ from autopilot.gcs import GcsConfig, GcsEndpoint, LinkConfig
 from autopilot.params import DEFAULT_CHECKS, ParamDef, default_store
 from autopilot.vehicle import AutopilotVehicle
 from evtol.airframe import AirframeError, load_airframe
-from evtol.cli import CliError, Parser, int_in, run_cli
+from evtol.cli import CliError, Parser, add_busy_poll_option, run_cli
 from evtol.lpv import build_all_families
 from evtol.wire import hil
 from evtol.wire.busy_poll import DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
@@ -65,10 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="set a parameter at start (repeatable), e.g. SYS_FAILURE_EN=1")
     ap.add_argument("--reconnect-timeout", type=float, default=math.inf,
                     help="exit after this many seconds without the plant (default: retry forever)")
-    ap.add_argument("--busy-poll-us", type=int_in("--busy-poll-us", 0, 999_999),
-                    default=round(DEFAULT_BUSY_POLL_S * 1e6), metavar="US",
-                    help="poll the plant's links this long before blocking, while that pays off "
-                    "(0: always block; default %(default)s; docs/performance.md)")
+    add_busy_poll_option(ap, DEFAULT_BUSY_POLL_S, "poll the plant's links")
     ap.add_argument("--quiet", action="store_true")
     return ap
 

@@ -78,6 +78,14 @@ def positive_seconds(text: str) -> float:
     return v
 
 
+def add_busy_poll_option(ap: argparse.ArgumentParser, default_s: float, what: str) -> None:
+    """``--busy-poll-us US`` (int, 0..999999, default ``default_s`` in us) of the lockstep processes;
+    ``what`` says what is polled for (evtol.wire.busy_poll). The value arrives as ``args.busy_poll_us``."""
+    ap.add_argument("--busy-poll-us", type=int_in("--busy-poll-us", 0, 999_999), default=round(default_s * 1e6),
+                    metavar="US", help=f"{what} this long before blocking, while that pays off "
+                    "(0: always block; default %(default)s; docs/performance.md)")
+
+
 def run_cli(main: Callable[[], int]) -> int:
     """Run a CLI main; a CliError (or Ctrl-C) becomes one line on stderr and a non-zero exit."""
     try:

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from evtol.airframe import AirframeError, load_airframe
-from evtol.cli import CliError, Parser, int_in, run_cli
+from evtol.cli import CliError, Parser, add_busy_poll_option, run_cli
 from evtol.wire import hil
 from evtol.wire.busy_poll import PLANT_DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
 from evtol.wire.busy_poll import BusyPoll
@@ -441,10 +441,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--record", type=Path, default=None, help="write the state/command series (.npz) at the end")
     ap.add_argument("--connect-timeout", type=float, default=math.inf,
                     help="seconds to wait for the autopilot (default: as long as it takes, like PX4 SITL)")
-    ap.add_argument("--busy-poll-us", type=int_in("--busy-poll-us", 0, 999_999),
-                    default=round(DEFAULT_BUSY_POLL_S * 1e6), metavar="US",
-                    help="lockstep at --speed-factor max: poll for the commands this long before blocking, "
-                    "while that pays off (0: always block; default %(default)s; docs/performance.md)")
+    add_busy_poll_option(ap, DEFAULT_BUSY_POLL_S, "lockstep at --speed-factor max: poll for the commands")
     ap.add_argument("--quiet", action="store_true")
     return ap
 

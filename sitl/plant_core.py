@@ -28,7 +28,6 @@ from evtol.airframe import N_ROTORS, Airframe
 from evtol.dynamics import (
     P_G,
     P_UCAP,
-    esc_apply,
     gear_loads,
     ground_state,
     hover_state,
@@ -64,13 +63,10 @@ def specific_force_B(s: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def _step_kernel(s, u_cmd, p_avail_W, p, dt):
-    """One plant step in one compiled call: (s after dt, u_max (6,) and applied u (6,) at the start of
-    the step, limit flags (6,), specific force (3,) at the new state with the applied u).
-
-    The same arithmetic as esc_apply, _flags, rk4_step and specific_force_B called one by one.
-    """
-    n = s[13:19]
+def _esc_limits(u_cmd, n, p_avail_W, p):
+    """What the six ESCs do with commands u_cmd (6,) at rotor speeds n (6,): (u_max (6,) of eq. 14, the
+    applied u (6,) = u_cmd clipped to [0, u_max], limit flags (6,): FLAG_POWER_LIMIT where the command
+    exceeded a power-limited u_max, FLAG_TORQUE_LIMIT where it exceeded the torque cap)."""
     umax = input_limit(n, p_avail_W, p)
     u_applied = np.empty(6)
     flags = np.zeros(6, dtype=np.int64)
@@ -79,6 +75,14 @@ def _step_kernel(s, u_cmd, p_avail_W, p, dt):
         u_applied[i] = min(max(u_cmd[i], 0.0), umax[i])
         if u_cmd[i] > umax[i]:
             flags[i] = FLAG_POWER_LIMIT if umax[i] < ucap else FLAG_TORQUE_LIMIT
+    return umax, u_applied, flags
+
+
+@njit(cache=True)
+def _step_kernel(s, u_cmd, p_avail_W, p, dt):
+    """One plant step in one compiled call: (s after dt, u_max (6,) and applied u (6,) at the start of
+    the step, limit flags (6,), specific force (3,) at the new state with the applied u)."""
+    umax, u_applied, flags = _esc_limits(u_cmd, s[13:19], p_avail_W, p)
     s_new = rk4_step(s, u_cmd, p_avail_W, p, dt)
     return s_new, umax, u_applied, flags, specific_force_B(s_new, u_applied, p)
 
@@ -322,16 +326,6 @@ def _constant_until(failures: list[MotorFailure], t_s: float) -> float:
     return end
 
 
-def _flags(u_cmd: np.ndarray, n: np.ndarray, p_avail: np.ndarray, p: np.ndarray) -> np.ndarray:
-    umax = input_limit(n, p_avail, p)
-    out = np.zeros(N_ROTORS, dtype=int)
-    limited = u_cmd > umax
-    ucap = p[P_UCAP]
-    out[limited & (umax < ucap)] |= FLAG_POWER_LIMIT
-    out[limited & (umax >= ucap)] |= FLAG_TORQUE_LIMIT
-    return out
-
-
 class LpvPlant(NonlinearPlant):
     """The affine LPV model of eq. (4) used as the plant (the paper's Fig. 5 comparison).
 
@@ -358,10 +352,8 @@ class LpvPlant(NonlinearPlant):
         n = self.x[12:18]
         self._n_at_apply = n.copy()
         p_avail = self._available()
-        self._u_max_at_apply = input_limit(n, p_avail, self.p)
-        u = esc_apply(u_cmd, n, p_avail, self.p)
+        self._u_max_at_apply, u, self._c.flags = _esc_limits(u_cmd, n, p_avail, self.p)
         self._c.u_applied = u
-        self._c.flags = _flags(u_cmd, n, p_avail, self.p)
         rho, _ = rho_from_speed(float(n[self.motor - 1]), self.af.hover_speed_rad_s)
         m = self.family.evaluate(rho)
         self.x = m.x0 + m.A @ (self.x - m.x0) + m.B @ (u - m.u0)

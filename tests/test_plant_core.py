@@ -6,9 +6,19 @@ from __future__ import annotations
 import numpy as np
 
 from evtol.airframe import load_airframe
-from evtol.dynamics import esc_apply, input_limit, rk4_step
+from evtol.dynamics import P_UCAP, esc_apply, input_limit, rk4_step
 from sitl.esc import MotorFailure, available_power_W
-from sitl.plant_core import NonlinearPlant, PlantConfig, _flags, specific_force_B
+from sitl.plant_core import FLAG_POWER_LIMIT, FLAG_TORQUE_LIMIT, NonlinearPlant, PlantConfig, specific_force_B
+
+
+def _flags(u_cmd: np.ndarray, n: np.ndarray, p_avail: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """The limit flags in numpy (the plant's implementation before it was compiled): the reference."""
+    umax = input_limit(n, p_avail, p)
+    out = np.zeros(6, dtype=int)
+    limited = u_cmd > umax
+    out[limited & (umax < p[P_UCAP])] |= FLAG_POWER_LIMIT
+    out[limited & (umax >= p[P_UCAP])] |= FLAG_TORQUE_LIMIT
+    return out
 
 
 def test_fused_step_and_cached_power_equal_the_separate_functions_bit_for_bit():
