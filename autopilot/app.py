@@ -34,8 +34,8 @@ import numpy as np
 
 from autopilot.commander import Commander, CommanderOutput, flight_step
 from autopilot.controller import ControlOutput, HoverController
-from autopilot.scheduler import FailureStatus
 from evtol.frames import plant_to_design
+from evtol.messages import FailureStatus
 from evtol.wire import hil
 from evtol.wire.busy_poll import DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
 from evtol.wire.busy_poll import BusyPoll

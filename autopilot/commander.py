@@ -59,10 +59,10 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from autopilot.controller import ControlOutput, HoverController
-from autopilot.scheduler import HEALTHY, FailureStatus
 from autopilot.vehicle_api import FlightMode
-from evtol.airframe import N_ROTORS, Airframe
+from evtol.airframe import Airframe
 from evtol.frames import N_DESIGN_STATES, X_DX, X_DY, X_DZ, X_VZ, X_YAW
+from evtol.messages import HEALTHY, N_ROTORS, FailureStatus
 
 __all__ = [
     "Phase",

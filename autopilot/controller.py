@@ -44,11 +44,12 @@ from numba import njit, types
 
 from autopilot.mpc import CondensedMpc, MpcConfig
 from autopilot.reference import ReferenceCompensator, ReferenceConfig
-from autopilot.scheduler import HEALTHY, FailureStatus, RhoScheduler
+from autopilot.scheduler import RhoScheduler
 from evtol.airframe import Airframe
 from evtol.dynamics import input_limit
 from evtol.frames import N_DESIGN_STATES, N_INPUTS, X_DX, X_DY, X_DZ, X_YAW
 from evtol.lpv import RHO_MAX, RHO_MIN, LPVFamily, LPVPoint, build_all_families
+from evtol.messages import HEALTHY, FailureStatus
 
 
 @dataclass(frozen=True)

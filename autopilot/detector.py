@@ -80,8 +80,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, types
 
-from autopilot.scheduler import HEALTHY, FailureStatus
-from evtol.airframe import N_ROTORS, Airframe
+from evtol.airframe import Airframe
+from evtol.messages import HEALTHY, N_ROTORS, FailureStatus
 
 #: Event kinds.
 EVENT_LOST = "lost"

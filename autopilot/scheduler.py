@@ -9,38 +9,14 @@ Outputs: rho in [1, rho(r)] (eq. 3, clamped to the failure's own equilibrium, wi
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from evtol.airframe import N_ROTORS, Airframe
+from evtol.airframe import Airframe
 from evtol.dynamics import input_limit, pack_params
 from evtol.lpv import rho_from_speed
-
-
-@dataclass(frozen=True)
-class FailureStatus:
-    """Which motor has lost power (1..6, None = healthy) and the remaining fraction of hover power.
-
-    ``power_fraction`` is r of eq. (13): the failed motor can deliver r x P_h.
-    """
-
-    motor: int | None = None
-    power_fraction: float = 1.0
-
-    def __post_init__(self) -> None:
-        if self.motor is not None and not (isinstance(self.motor, int) and 1 <= self.motor <= N_ROTORS):
-            raise ValueError(f"FailureStatus.motor must be 1..{N_ROTORS} or None, got {self.motor!r}")
-        if not math.isfinite(self.power_fraction) or not 0.0 <= self.power_fraction <= 1.0:
-            raise ValueError(f"FailureStatus.power_fraction must be in [0, 1], got {self.power_fraction!r}")
-
-    @property
-    def failed(self) -> bool:
-        return self.motor is not None
-
-
-HEALTHY = FailureStatus()
+from evtol.messages import N_ROTORS, FailureStatus
 
 
 @dataclass(frozen=True)

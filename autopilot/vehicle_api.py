@@ -25,6 +25,8 @@ from typing import Protocol, runtime_checkable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from evtol.messages import N_ROTORS
+
 __all__ = [
     "N_MOTORS",
     "FlightMode",
@@ -36,7 +38,7 @@ __all__ = [
     "VehicleAPI",
 ]
 
-N_MOTORS = 6
+N_MOTORS = N_ROTORS  # the rotor count of evtol.messages
 
 # PX4 custom-mode numbers (PX4 src/modules/commander/px4_custom_mode.h; also pymavlink.mavutil).
 PX4_MAIN_MANUAL = 1

@@ -22,7 +22,8 @@ from typing import Any
 
 import numpy as np
 
-N_ROTORS = 6
+from evtol.messages import N_ROTORS
+
 N_GEAR_POINTS = 4
 MOTOR_NAMES = ("front-right", "front-left", "mid-right", "mid-left", "rear-right", "rear-left")
 

@@ -16,9 +16,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from evtol.airframe import N_ROTORS, Airframe
+from evtol.airframe import Airframe
 from evtol.dynamics import pack_params
 from evtol.linearize import discretize_zoh, jacobians
+from evtol.messages import N_ROTORS
 from evtol.trim import trim
 
 RHO_MIN = 1.0

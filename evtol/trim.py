@@ -15,9 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize
 
-from evtol.airframe import N_ROTORS, Airframe
+from evtol.airframe import Airframe
 from evtol.dynamics import design_derivative, pack_params
 from evtol.frames import N_DESIGN_STATES, X_PITCH, X_ROLL
+from evtol.messages import N_ROTORS
 
 
 class TrimError(ValueError):

@@ -31,11 +31,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink import mavutil
 
+from evtol.messages import N_ROTORS
 from gcs_tools.link import landed_state_name, mavlink
 
 __all__ = ["N_MOTORS", "TelemetryState", "body_velocity_paper", "quat_to_dcm", "CSV_COLUMNS", "csv_row"]
 
-N_MOTORS = 6
+N_MOTORS = N_ROTORS  # the rotor count of evtol.messages
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
 _TIMED = ("ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "NAMED_VALUE_FLOAT",
           "NAMED_VALUE_INT")

@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evtol.airframe import N_ROTORS, Airframe
+from evtol.airframe import Airframe
+from evtol.messages import N_ROTORS
 
 
 class FailureError(ValueError):

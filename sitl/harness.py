@@ -14,9 +14,9 @@ from typing import Protocol
 import numpy as np
 
 from autopilot.controller import HoverController
-from autopilot.scheduler import HEALTHY, FailureStatus
 from evtol.airframe import Airframe
 from evtol.lpv import LPVFamily
+from evtol.messages import HEALTHY, FailureStatus
 from sitl.metrics import RunResult, metrics  # noqa: F401  (re-exported)
 from sitl.plant_core import EscTelemetry, LpvPlant, NonlinearPlant, PlantConfig
 from sitl.scenario import Scenario

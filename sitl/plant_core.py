@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from evtol.airframe import N_ROTORS, Airframe
+from evtol.airframe import Airframe
 from evtol.dynamics import (
     P_G,
     P_UCAP,
@@ -38,10 +38,11 @@ from evtol.dynamics import (
 )
 from evtol.frames import design_to_plant, plant_to_design, quat_to_dcm
 from evtol.lpv import LPVFamily, build_family, rho_from_speed
+from evtol.messages import N_ROTORS, EscFlags
 from sitl.esc import MotorFailure, available_power_W
 
-FLAG_POWER_LIMIT = 1
-FLAG_TORQUE_LIMIT = 2
+FLAG_POWER_LIMIT = int(EscFlags.POWER_LIMIT)  # module constants: numba reads them at compile time
+FLAG_TORQUE_LIMIT = int(EscFlags.TORQUE_LIMIT)
 
 
 @njit(cache=True)

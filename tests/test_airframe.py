@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evtol.airframe import N_ROTORS, Airframe, AirframeError, load_airframe, parameter_table
+from evtol.airframe import Airframe, AirframeError, load_airframe, parameter_table
+from evtol.messages import N_ROTORS
 
 PACKAGED_TOML = resources.files("evtol.data").joinpath("hexa_evtol.toml").read_text()
 

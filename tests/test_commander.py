@@ -26,12 +26,12 @@ from autopilot.commander import (
     profile_step,
 )
 from autopilot.controller import HoverController
-from autopilot.scheduler import HEALTHY, FailureStatus
 from autopilot.vehicle_api import FlightMode
 from evtol.airframe import load_airframe
 from evtol.dynamics import ground_state, hover_state, static_gear_deflection_m
 from evtol.frames import plant_to_design
 from evtol.lpv import build_family
+from evtol.messages import HEALTHY, FailureStatus
 from sitl.esc import MotorFailure
 from sitl.plant_core import NonlinearPlant, PlantConfig
 

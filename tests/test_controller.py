@@ -13,8 +13,9 @@ from autopilot.config import PresetError, controller_config, load_preset
 from autopilot.controller import ControllerConfig, ControlOutput, HoverController, _control_output
 from autopilot.mpc import MpcConfig
 from autopilot.reference import ReferenceCompensator, ReferenceConfig
-from autopilot.scheduler import HEALTHY, FailureStatus, RhoScheduler
+from autopilot.scheduler import RhoScheduler
 from evtol.lpv import build_all_families
+from evtol.messages import HEALTHY, FailureStatus
 from evtol.trim import trim
 
 

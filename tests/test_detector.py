@@ -25,9 +25,9 @@ from autopilot.detector import (
     check_params,
     param_table,
 )
-from autopilot.scheduler import HEALTHY, FailureStatus
-from evtol.airframe import N_ROTORS, Airframe
+from evtol.airframe import Airframe
 from evtol.dynamics import esc_apply, pack_params
+from evtol.messages import HEALTHY, N_ROTORS, FailureStatus
 from sitl.esc import MotorFailure
 from sitl.harness import make_plant, metrics, run_closed_loop
 from sitl.plant_core import EscTelemetry, NonlinearPlant, PlantConfig

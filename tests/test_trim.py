@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from evtol.airframe import N_ROTORS
 from evtol.dynamics import design_derivative
+from evtol.messages import N_ROTORS
 from evtol.trim import TrimError, failed_rotor_speed, rho_of_speed, trim
 from sitl import trim as trim_cli
 

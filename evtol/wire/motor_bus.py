@@ -49,9 +49,11 @@ import cantools
 from cantools.database.can import Database
 from cantools.database.can import Message as DbcMessage
 
+from evtol.messages import ESC_FLAGS_ALL as _ALL_FLAGS
+from evtol.messages import N_ROTORS as N_ESC
+from evtol.messages import EscFlags  # noqa: F401  (the status bits; defined in evtol.messages)
 from evtol.wire.can_tcp import new_message
 
-N_ESC: Final = 6
 STEP_MODULUS: Final = 2**32
 DBC_RESOURCE: Final = "motor_bus.dbc"
 
@@ -59,20 +61,6 @@ DBC_RESOURCE: Final = "motor_bus.dbc"
 COMMAND_ID_BASE: Final = 0x100
 STATUS_ID_BASE: Final = 0x200
 ELECTRICAL_ID_BASE: Final = 0x210
-
-
-class EscFlags(enum.IntFlag):
-    """Status flag bits of ``EscStatus.flags`` (DBC signals PowerLimit .. CommandTimeout)."""
-
-    POWER_LIMIT = 1  # bit 0: command limited by available power (eq. 13-14)
-    TORQUE_LIMIT = 2  # bit 1: command limited by the motor torque cap
-    OVER_TEMPERATURE = 4  # bit 2: motor over temperature
-    COMMAND_TIMEOUT = 8  # bit 3: no valid command in time; ESC holds zero torque
-
-
-_ALL_FLAGS: Final = int(
-    EscFlags.POWER_LIMIT | EscFlags.TORQUE_LIMIT | EscFlags.OVER_TEMPERATURE | EscFlags.COMMAND_TIMEOUT
-)
 
 
 # ---- frames -------------------------------------------------------------------------------------
