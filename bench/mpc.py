@@ -33,6 +33,7 @@ import numpy as np  # noqa: E402
 from autopilot.config import controller_config, load_preset  # noqa: E402
 from autopilot.controller import HoverController  # noqa: E402
 from autopilot.mpc import CondensedMpc  # noqa: E402
+from autopilot.mpc_kernels import COMPILED, REFERENCE  # noqa: E402
 from evtol.airframe import load_airframe  # noqa: E402
 from evtol.lpv import build_all_families  # noqa: E402
 from sitl.harness import run_closed_loop  # noqa: E402
@@ -77,23 +78,23 @@ def compare_solvers(qps: list, cfg) -> list[dict]:
     # Our PIQP dense path (setup once, update per solve), exactly as the controller uses it.
     t = []
     for H, c, xl, xu in qps:
-        ours._set_hessian(H)
+        ours.set_hessian(H)
         t0 = time.perf_counter()
-        sol = ours._solve_piqp(c, xl, xu)
+        sol = ours.solve_piqp(c, xl, xu)
         t.append(time.perf_counter() - t0)
         ref_x.append(sol.du.ravel())
     rows.append({"solver": "piqp dense (ours)", "median_ms": 1e3 * float(np.median(t)),
                  "p99_ms": 1e3 * float(np.percentile(t, 99)), "max_abs_diff": 0.0, "failures": ours.stats.failures})
     # Our active set, kernel and reference. Each QP comes with a new H (the factors of the previous one
     # are dropped, so every QP pays one factorization at least) and the previous sample's warm start.
-    for compiled, label in ((True, "active set + KKT check (ours, kernel)"),
-                            (False, "active set + KKT check (ours, reference)")):
-        fast = CondensedMpc(cfg, compiled=compiled)
+    for kernels, label in ((COMPILED, "active set + KKT check (ours, kernel)"),
+                           (REFERENCE, "active set + KKT check (ours, reference)")):
+        fast = CondensedMpc(cfg, kernels)
         t, diffs, fails = [], [], 0
         for (H, c, xl, xu), xr in zip(qps, ref_x, strict=True):
-            fast._set_hessian(H)
+            fast.set_hessian(H)
             t0 = time.perf_counter()
-            x = fast._active_set(c, xl, xu)
+            x = fast.active_set(c, xl, xu)
             t.append(time.perf_counter() - t0)
             if x is None:
                 fails += 1
@@ -136,15 +137,15 @@ def condensing_cost(af, fams, preset: str, repeats: int = 200) -> list[dict]:
     cfg = controller_config(load_preset(preset)).mpc
     model = fams[1].evaluate(2.5)
     rows = []
-    for compiled in (True, False):
-        mpc = CondensedMpc(cfg, compiled=compiled)
+    for kernels in (COMPILED, REFERENCE):
+        mpc = CondensedMpc(cfg, kernels)
         mpc.set_model(model.A, model.B)
         t = []
         for _ in range(repeats):
             t0 = time.perf_counter()
             mpc.set_model(model.A, model.B)
             t.append(time.perf_counter() - t0)
-        rows.append({"implementation": "structured kernel" if compiled else "dense numpy reference",
+        rows.append({"implementation": "structured kernel" if kernels is COMPILED else "dense numpy reference",
                      "median_us": 1e6 * float(np.median(t)), "p99_us": 1e6 * float(np.percentile(t, 99))})
     return rows
 

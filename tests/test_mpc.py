@@ -10,6 +10,7 @@ from scipy.linalg import solve_discrete_are
 
 import autopilot.mpc as mpc_module
 from autopilot.mpc import CondensedMpc, MpcConfig, MpcSolution
+from autopilot.mpc_kernels import COMPILED, REFERENCE
 from evtol.lpv import build_family
 
 
@@ -34,10 +35,13 @@ def _naive_qp(A, B, q, r, N, dx, ref):
     return H, c
 
 
-@pytest.mark.parametrize("compiled", [True, False], ids=["structured_kernel", "reference"])
-def test_condensed_hessian_and_gradient_match_the_literal_eq_8_construction(model, compiled):
+_BOTH = pytest.mark.parametrize("kernels", [COMPILED, REFERENCE], ids=["compiled", "reference"])
+
+
+@pytest.mark.parametrize("kernels", [COMPILED, REFERENCE], ids=["structured_kernel", "dense_reference"])
+def test_condensed_hessian_and_gradient_match_the_literal_eq_8_construction(model, kernels):
     cfg = MpcConfig(horizon=8)
-    mpc = CondensedMpc(cfg, compiled=compiled)
+    mpc = CondensedMpc(cfg, kernels)
     mpc.set_model(model.A, model.B)
     rng = np.random.default_rng(3)
     dx = rng.normal(size=18) * 0.1
@@ -53,7 +57,7 @@ def test_condensed_hessian_and_gradient_match_the_literal_eq_8_construction(mode
                          ids=["table4", "two_weighted_states"])
 def test_structured_condensing_kernel_matches_the_dense_reference_to_rounding(model, q_diag):
     cfg = MpcConfig(q_diag=q_diag, horizon=13, control_horizon=3)
-    fast, ref = CondensedMpc(cfg), CondensedMpc(cfg, compiled=False)
+    fast, ref = CondensedMpc(cfg), CondensedMpc(cfg, kernels=REFERENCE)
     fast.set_model(model.A, model.B)
     ref.set_model(model.A, model.B)
     np.testing.assert_allclose(fast.hessian, ref.hessian, rtol=0, atol=1e-14 * np.abs(ref.hessian).max())
@@ -61,6 +65,23 @@ def test_structured_condensing_kernel_matches_the_dense_reference_to_rounding(mo
     dx, dx_ref = rng.normal(size=18), rng.normal(size=18)
     c_ref = ref.gradient(dx, dx_ref)
     np.testing.assert_allclose(fast.gradient(dx, dx_ref), c_ref, rtol=0, atol=1e-14 * np.abs(c_ref).max())
+
+
+def test_condense_kernel_and_reference_write_the_same_arrays_from_the_same_arguments(model):
+    """The pair's shared signature: every output array (H, F', Gsum') written in full, equal to rounding."""
+    N, q = 9, np.asarray(MpcConfig().q_diag)
+    rows = np.flatnonzero(q > 0).astype(np.int64)
+    r_hat = np.tile(np.asarray(MpcConfig().r_diag), N)
+    A, B = np.ascontiguousarray(model.A), np.ascontiguousarray(model.B)
+    n, nv = A.shape[0], N * B.shape[1]
+    out = {}
+    for kernels in (COMPILED, REFERENCE):
+        H, Ft, Gsum_t = np.full((nv, nv), np.nan), np.full((n, nv), np.nan), np.full((rows.size, nv), np.nan)
+        kernels.condense(A, B, rows, q[rows], r_hat, N, H, Ft, Gsum_t)
+        out[kernels.name] = (H, Ft, Gsum_t)
+    for a, b in zip(out["compiled"], out["reference"], strict=True):
+        assert np.all(np.isfinite(a)) and np.all(np.isfinite(b))
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-14 * np.abs(b).max())
 
 
 def _seeded_qps(model, u_cap, n, seed):
@@ -94,15 +115,17 @@ def test_compiled_solve_matches_the_reference_solve_on_seeded_qps(airframe, cfg)
     from evtol.lpv import build_family
 
     fam = build_family(airframe, 1)
-    fast, ref = CondensedMpc(cfg), CondensedMpc(cfg, compiled=False)
+    fast, ref = CondensedMpc(cfg), CondensedMpc(cfg, kernels=REFERENCE)
     for rho in (1.0, 2.6, 3.0, 4.0):  # each set_model must drop the factors of the previous H
         m = fam.evaluate(rho)
         fast.set_model(m.A, m.B)
         ref.set_model(m.A, m.B)
+        assert fast.factor_pool.cached == ref.factor_pool.cached == 0
         for dx, dx_ref, lb, ub in _seeded_qps(m, airframe.torque_cap_input_rad_s2, 40, seed=int(10 * rho)):
             _assert_same_solution(fast.solve(dx, dx_ref, lb, ub), ref.solve(dx, dx_ref, lb, ub))
-            assert np.array_equal(fast._guess_lower, ref._guess_lower)
-            assert np.array_equal(fast._guess_upper, ref._guess_upper)
+            for a, b in zip(fast.warm_start, ref.warm_start, strict=True):
+                assert np.array_equal(a, b)
+            assert fast.factor_pool == ref.factor_pool
     assert dataclasses.asdict(fast.stats) == dataclasses.asdict(ref.stats)
     if cfg.solver == "active_set" and cfg.active_set_max_iter > 1:
         assert fast.stats.active_set_solves > 0
@@ -112,24 +135,56 @@ def test_compiled_solve_matches_the_reference_solve_on_seeded_qps(airframe, cfg)
 
 def test_compiled_active_set_with_a_two_slot_factor_pool_evicts_and_stays_exact(airframe, monkeypatch):
     """A pool smaller than the number of free sets in play: factors are evicted (FIFO) and recomputed,
-    and the answers stay those of the reference (whose dict cache keeps 32)."""
+    and the answers stay those of the reference (same pool size, same FIFO bookkeeping, its own factors
+    from scipy's dpotrf) and of a reference with the default 32 slots."""
     from evtol.lpv import build_family
 
+    roomy = CondensedMpc(MpcConfig(), kernels=REFERENCE)
     monkeypatch.setattr(mpc_module, "CHOL_CACHE_SIZE", 2)
-    fast, ref = CondensedMpc(MpcConfig()), CondensedMpc(MpcConfig(), compiled=False)
-    assert fast._pool.shape[0] == 2
+    fast, ref = CondensedMpc(MpcConfig()), CondensedMpc(MpcConfig(), kernels=REFERENCE)
+    assert fast.factor_pool.slots == ref.factor_pool.slots == 2 and roomy.factor_pool.slots == 32
     m = build_family(airframe, 4).evaluate(1.7)
-    fast.set_model(m.A, m.B)
-    ref.set_model(m.A, m.B)
+    for mpc in (fast, ref, roomy):
+        mpc.set_model(m.A, m.B)
     for dx, dx_ref, lb, ub in _seeded_qps(m, airframe.torque_cap_input_rad_s2, 60, seed=5):
-        _assert_same_solution(fast.solve(dx, dx_ref, lb, ub), ref.solve(dx, dx_ref, lb, ub))
-    assert fast._ints[mpc_module._I_POOL + 1] > 2, "more factorizations than slots: eviction exercised"
-    assert fast._ints[mpc_module._I_POOL] == 2
+        a = fast.solve(dx, dx_ref, lb, ub)
+        _assert_same_solution(a, ref.solve(dx, dx_ref, lb, ub))
+        _assert_same_solution(a, roomy.solve(dx, dx_ref, lb, ub))
+        assert fast.factor_pool == ref.factor_pool
+    assert fast.factor_pool.factorizations > 2, "more factorizations than slots: eviction exercised"
+    assert fast.factor_pool.cached == 2
+    assert roomy.factor_pool.factorizations < fast.factor_pool.factorizations
 
 
-@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "reference"])
-def test_non_finite_or_crossed_bounds_are_refused_by_both_paths(model, compiled):
-    mpc = CondensedMpc(MpcConfig(), compiled=compiled)
+def test_active_set_alone_on_given_qps_kernel_equals_reference_and_piqp(model, airframe):
+    """``set_hessian`` + ``active_set`` (the benchmark's entry: H, c, bounds given) in both implementations,
+    QP after QP with the warm start and the factor pool carried over, and against ``solve_piqp``."""
+    src = CondensedMpc(MpcConfig(solver="piqp"))
+    src.set_model(model.A, model.B)
+    fast, ref = CondensedMpc(MpcConfig()), CondensedMpc(MpcConfig(), kernels=REFERENCE)
+    for mpc in (fast, ref):
+        mpc.set_hessian(src.hessian)
+    accepted = 0
+    for dx, dx_ref, lb, ub in _seeded_qps(model, airframe.torque_cap_input_rad_s2, 30, seed=2):
+        c, xl, xu = src.gradient(dx, dx_ref), np.tile(lb, 20), np.tile(ub, 20)
+        a, b = fast.active_set(c, xl, xu), ref.active_set(c, xl, xu)
+        assert (a is None) == (b is None)
+        assert fast.factor_pool == ref.factor_pool
+        if a is not None:
+            accepted += 1
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-11 * (1.0 + np.abs(b).max()))
+            # The exact optimum is never worse than PIQP's interior-point answer (which, at its tolerance,
+            # can sit a few 1e-2 away from it when many bounds are active).
+            p = src.solve_piqp(c, xl, xu).du.ravel()
+            H = src.hessian
+            f_a, f_p = 0.5 * a @ H @ a + c @ a, 0.5 * p @ H @ p + c @ p
+            assert f_a <= f_p + 1e-12 * abs(f_p)
+    assert accepted > 20 and fast.stats.solves == 0, "active_set alone leaves the counters alone"
+
+
+@_BOTH
+def test_non_finite_or_crossed_bounds_are_refused_by_both_implementations(model, kernels):
+    mpc = CondensedMpc(MpcConfig(), kernels)
     mpc.set_model(model.A, model.B)
     lb, ub = -model.u0, 200.0 - model.u0
     bad_ub = ub.copy()
@@ -151,8 +206,9 @@ def test_non_finite_or_crossed_bounds_are_refused_by_both_paths(model, compiled)
     assert not sol.ok and sol.status == "non-finite problem data" and np.all(np.isfinite(sol.du))
 
 
-def test_compiled_solve_takes_strided_and_read_only_vectors_and_refuses_wrong_shapes(model):
-    mpc = CondensedMpc(MpcConfig())
+@_BOTH
+def test_solve_takes_strided_and_read_only_vectors_and_refuses_wrong_shapes(model, kernels):
+    mpc = CondensedMpc(MpcConfig(), kernels)
     mpc.set_model(model.A, model.B)
     dx = np.zeros(36)[::2]  # strided
     dx[3] = 0.01
@@ -176,10 +232,10 @@ def test_fast_mpc_solution_constructor_builds_the_same_frozen_dataclass():
         a.ok = False  # type: ignore[misc]
 
 
-@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "reference"])
-def test_active_set_fast_path_returns_the_piqp_optimum_with_active_bounds(model, airframe, compiled):
+@_BOTH
+def test_active_set_fast_path_returns_the_piqp_optimum_with_active_bounds(model, airframe, kernels):
     rng = np.random.default_rng(7)
-    fast = CondensedMpc(MpcConfig(solver="active_set"), compiled=compiled)
+    fast = CondensedMpc(MpcConfig(solver="active_set"), kernels)
     ref_solver = CondensedMpc(MpcConfig(solver="piqp", eps_abs=1e-10, eps_rel=1e-10, max_iter=200))
     for m in (fast, ref_solver):
         m.set_model(model.A, model.B)
@@ -210,8 +266,9 @@ def test_active_set_fast_path_returns_the_piqp_optimum_with_active_bounds(model,
     assert n_active > 0, "the problems must exercise active bounds"
 
 
-def test_failed_piqp_solve_is_reported_not_returned_as_a_plan(model):
-    mpc = CondensedMpc(MpcConfig(solver="piqp", max_iter=1))
+@_BOTH
+def test_failed_piqp_solve_is_reported_not_returned_as_a_plan(model, kernels):
+    mpc = CondensedMpc(MpcConfig(solver="piqp", max_iter=1), kernels)
     mpc.set_model(model.A, model.B)
     dx = np.zeros(18)
     dx[3] = 0.05
