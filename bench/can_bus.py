@@ -63,9 +63,9 @@ from evtol.wire.motor_bus import (  # noqa: E402
     EscStatus,
     MotorBusCodec,
     StepCollector,
-    _cantools_path,
     load_database,
 )
+from evtol.wire.motor_bus.codec import _cantools_path  # noqa: E402  (the codec's fallback, for comparison)
 
 # A classic-CAN alternative of the status frame, for the layout comparison only (not used by the stack).
 CLASSIC_STATUS_DBC = """VERSION ""

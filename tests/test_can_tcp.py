@@ -37,7 +37,6 @@ from evtol.wire.can_tcp import (
     parse_channel,
     parse_record,
     parse_records,
-    split_records,
     unpack_record,
 )
 from evtol.wire.motor_bus import EscCommand, EscStatus, MotorBusCodec
@@ -108,6 +107,27 @@ def recv_pumping(hub: TcpCanHub, bus: can.BusABC, timeout_s: float = WAIT_S) -> 
 
 def frame(arb: int, payload: bytes, fd: bool = False) -> can.Message:
     return can.Message(arbitration_id=arb, data=payload, is_extended_id=False, is_fd=fd)
+
+
+def split_records(buf: bytes | bytearray) -> tuple[list[bytes], int, MalformedRecordError | None]:
+    """Complete records at the start of ``buf``: (records as bytes, bytes they use, error).
+
+    The reference the record parsers are checked against, one ``check_header`` per record.
+    Scanning stops at the first incomplete record, or at the first bad header, which is returned
+    as ``error`` (the records before it are good and returned).
+    """
+    out: list[bytes] = []
+    pos = 0
+    while len(buf) - pos >= HEADER_SIZE:
+        try:
+            size = check_header(buf, pos)
+        except MalformedRecordError as exc:
+            return out, pos, exc
+        if len(buf) - pos < size:
+            break
+        out.append(bytes(buf[pos : pos + size]))
+        pos += size
+    return out, pos, None
 
 
 # ---- entry point and addresses ------------------------------------------------------------------
@@ -387,14 +407,14 @@ def test_new_message_is_can_message_called_positionally_and_equals_the_keyword_f
 
 
 def test_new_message_falls_back_to_keywords_if_python_can_reorders_its_constructor(monkeypatch) -> None:
-    import evtol.wire.can_tcp as can_tcp
+    from evtol.wire.can_tcp import record
 
     def reordered(obj):
         params = [inspect.Parameter(n, inspect.Parameter.POSITIONAL_OR_KEYWORD) for n in reversed(MESSAGE_ARGS)]
         return inspect.Signature(params)
 
-    monkeypatch.setattr(can_tcp.inspect, "signature", reordered)
-    adapter = can_tcp._positional_message_constructor()
+    monkeypatch.setattr(record.inspect, "signature", reordered)
+    adapter = record._positional_message_constructor()
     assert adapter is not can.Message
     m = adapter(1.0, 0x10, True, False, False, None, 2, b"\x01\x02", False, True, False, False, False)
     assert m.equals(can.Message(timestamp=1.0, arbitration_id=0x10, data=b"\x01\x02"))

@@ -7,21 +7,6 @@ position or a scale factor: ``MotorBusCodec`` generates each frame's encoder and
 loaded DBC's signals (shifts and masks on the payload as one little-endian integer, cantools'
 scaling formula) and falls back to cantools for any layout that cannot be done exactly that way.
 
-Frames (motor numbering is the paper's: 1 front-right, 2 front-left, 3 mid-right, 4 mid-left,
-5 rear-right, 6 rear-left):
-
-======================  ===========  ========  ======  ==========================================
-frame                   id           bytes     period  direction
-======================  ===========  ========  ======  ==========================================
-``EscCommand``          0x100 + i    8 (FD)    1 ms    autopilot -> ESC i: u_i (rad/s^2), step, armed
-``EscStatus``           0x200 + i    12 (FD)   1 ms    ESC i -> autopilot: n_i (rad/s), P_i (W), flags, step
-``EscElectrical``       0x210 + i    12 (FD)   100 ms  ESC i -> autopilot: V, A, degC, step
-======================  ===========  ========  ======  ==========================================
-
-u_i is the paper's input (eq. 11-12: ndot = -K n^2 + u, u = motor torque / spin inertia). Step
-counters carry the simulation step k modulo 2**32 (``STEP_MODULUS``); ``StepTracker`` compares them
-modulo 2**32, so the wrap (49.7 days at 1 kHz) is harmless.
-
 Inputs/outputs:
 - ``MotorBusCodec.encode(frame) -> can.Message``: raises ``ValueError`` for a value outside the DBC
   range (frames are finite by construction), ``TypeError`` for a non-frame. Never sends NaN.
@@ -34,11 +19,8 @@ Inputs/outputs:
 from __future__ import annotations
 
 import dataclasses
-import enum
 import functools
 import math
-import numbers
-import operator
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
@@ -49,149 +31,16 @@ import cantools
 from cantools.database.can import Database
 from cantools.database.can import Message as DbcMessage
 
-from evtol.messages import ESC_FLAGS_ALL as _ALL_FLAGS
 from evtol.messages import N_ROTORS as N_ESC
-from evtol.messages import EscFlags  # noqa: F401  (the status bits; defined in evtol.messages)
-from evtol.wire.can_tcp import new_message
+from evtol.wire.can_tcp.record import new_message
+from evtol.wire.motor_bus.frames import STEP_MODULUS, EscCommand, EscElectrical, EscFrame, EscStatus, _check_esc
 
-STEP_MODULUS: Final = 2**32
 DBC_RESOURCE: Final = "motor_bus.dbc"
 
 # Frame-id bases. The DBC is the authority: ``_Layout`` checks these against it at load time.
 COMMAND_ID_BASE: Final = 0x100
 STATUS_ID_BASE: Final = 0x200
 ELECTRICAL_ID_BASE: Final = 0x210
-
-
-# ---- frames -------------------------------------------------------------------------------------
-def _check_esc(esc: Any) -> int:
-    if type(esc) is int and 1 <= esc <= N_ESC:  # fast path
-        return esc
-    if isinstance(esc, bool):
-        raise ValueError(f"esc must be an int in 1..{N_ESC}, got {esc!r}")
-    try:
-        i = operator.index(esc)
-    except TypeError:
-        raise ValueError(f"esc must be an int in 1..{N_ESC}, got {esc!r}") from None
-    if not 1 <= i <= N_ESC:
-        raise ValueError(f"esc must be in 1..{N_ESC}, got {i}")
-    return i
-
-
-def _check_step(step: Any) -> int:
-    if type(step) is int and step >= 0:  # fast path
-        return step
-    if isinstance(step, bool):
-        raise ValueError(f"step must be a non-negative int, got {step!r}")
-    try:
-        k = operator.index(step)
-    except TypeError:
-        raise ValueError(f"step must be a non-negative int, got {step!r}") from None
-    if k < 0:
-        raise ValueError(f"step must be >= 0, got {k}")
-    return k
-
-
-def _check_finite(name: str, value: Any) -> float:
-    if type(value) is float and math.isfinite(value):  # fast path
-        return value
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ValueError(f"{name} must be a finite real number, got {value!r}")
-    x = float(value)
-    if not math.isfinite(x):
-        raise ValueError(f"{name} must be finite, got {x!r}")
-    return x
-
-
-def _finite_float(x: Any) -> bool:
-    """True if ``x`` is already an exact, finite Python float (the fast path of validation)."""
-    return type(x) is float and x - x == 0.0
-
-
-@dataclass(frozen=True, slots=True)
-class EscCommand:
-    """Autopilot -> ESC ``esc``: propeller acceleration command for simulation step ``step``.
-
-    esc: 1..6 (paper numbering). u_rad_s2: u_i = motor torque / spin inertia, rad/s^2 (eq. 11-12),
-    finite; the wire range is the DBC's (see ``MotorBusCodec.signal_range``). step: k >= 0, sent
-    modulo 2**32. armed: False makes the ESC apply zero torque.
-    """
-
-    esc: int
-    u_rad_s2: float
-    step: int
-    armed: bool = True
-
-    def __post_init__(self) -> None:
-        if not (type(self.esc) is int and 1 <= self.esc <= N_ESC):
-            object.__setattr__(self, "esc", _check_esc(self.esc))
-        if not _finite_float(self.u_rad_s2):
-            object.__setattr__(self, "u_rad_s2", _check_finite("u_rad_s2", self.u_rad_s2))
-        if not (type(self.step) is int and self.step >= 0):
-            object.__setattr__(self, "step", _check_step(self.step))
-        if type(self.armed) is not bool:
-            raise ValueError(f"armed must be a bool, got {self.armed!r}")
-
-
-@dataclass(frozen=True, slots=True)
-class EscStatus:
-    """ESC ``esc`` -> autopilot, every step: rotor speed n_i (rad/s), shaft power (W), flags, step.
-
-    flags: an int of ``EscFlags`` bits (0..15). step: the step k the values were sampled at.
-    """
-
-    esc: int
-    rotor_speed_rad_s: float
-    power_W: float
-    flags: int
-    step: int
-
-    def __post_init__(self) -> None:
-        if not (type(self.esc) is int and 1 <= self.esc <= N_ESC):
-            object.__setattr__(self, "esc", _check_esc(self.esc))
-        if not _finite_float(self.rotor_speed_rad_s):
-            object.__setattr__(self, "rotor_speed_rad_s", _check_finite("rotor_speed_rad_s", self.rotor_speed_rad_s))
-        if not _finite_float(self.power_W):
-            object.__setattr__(self, "power_W", _check_finite("power_W", self.power_W))
-        flags = self.flags
-        if not (type(flags) is int and 0 <= flags <= _ALL_FLAGS):
-            if isinstance(flags, bool):
-                raise ValueError(f"flags must be an int of EscFlags bits, got {flags!r}")
-            try:
-                flags = int(operator.index(flags))
-            except TypeError:
-                raise ValueError(f"flags must be an int of EscFlags bits, got {self.flags!r}") from None
-            if flags & ~_ALL_FLAGS or flags < 0:
-                raise ValueError(f"flags must use bits 0..3 only (EscFlags), got {flags:#x}")
-            object.__setattr__(self, "flags", flags)
-        if not (type(self.step) is int and self.step >= 0):
-            object.__setattr__(self, "step", _check_step(self.step))
-
-
-@dataclass(frozen=True, slots=True)
-class EscElectrical:
-    """ESC ``esc`` -> autopilot at 10 Hz: DC bus voltage (V), DC current (A), motor temperature (degC)."""
-
-    esc: int
-    voltage_V: float
-    current_A: float
-    temperature_C: float
-    step: int
-
-    def __post_init__(self) -> None:
-        if not (type(self.esc) is int and 1 <= self.esc <= N_ESC):
-            object.__setattr__(self, "esc", _check_esc(self.esc))
-        if not _finite_float(self.voltage_V):
-            object.__setattr__(self, "voltage_V", _check_finite("voltage_V", self.voltage_V))
-        if not _finite_float(self.current_A):
-            object.__setattr__(self, "current_A", _check_finite("current_A", self.current_A))
-        if not _finite_float(self.temperature_C):
-            object.__setattr__(self, "temperature_C", _check_finite("temperature_C", self.temperature_C))
-        if not (type(self.step) is int and self.step >= 0):
-            object.__setattr__(self, "step", _check_step(self.step))
-
-
-EscFrame = EscCommand | EscStatus | EscElectrical
 
 
 # ---- the DBC ------------------------------------------------------------------------------------
@@ -625,134 +474,3 @@ class MotorBusCodec:
         by_id = st.by_id
         by_id[fid] = by_id.get(fid, 0) + 1
         return frame
-
-
-# ---- step counters ------------------------------------------------------------------------------
-class StepEvent(enum.Enum):
-    """What one observed step counter meant, relative to the last one of the same ESC."""
-
-    FIRST = "first"  # first frame of this ESC
-    NEXT = "next"  # exactly last + 1
-    GAP = "gap"  # last + d with d > 1: d - 1 steps lost
-    DUPLICATE = "duplicate"  # same step again
-    OUT_OF_ORDER = "out_of_order"  # older than the last one (late or reordered); last is kept
-
-
-@dataclass(frozen=True, slots=True)
-class StepCounts:
-    """Per-ESC counters of a StepTracker."""
-
-    received: int = 0
-    lost: int = 0  # steps skipped (sum of d - 1 over gaps)
-    duplicate: int = 0
-    out_of_order: int = 0
-
-
-class StepTracker:
-    """Checks the step counters of one frame stream per ESC (lockstep depends on them).
-
-    Steps are compared modulo ``modulus`` (2**32 on the wire): a forward difference d in
-    [1, modulus/2) is progress (d > 1 counts d - 1 lost steps), 0 is a duplicate, anything else is
-    out of order (an old frame: ignored, ``last_step`` kept). Pass the wire value or the full step
-    k; both reduce modulo ``modulus``.
-    """
-
-    def __init__(self, n_esc: int = N_ESC, modulus: int = STEP_MODULUS) -> None:
-        if n_esc < 1 or modulus < 4:
-            raise ValueError("n_esc must be >= 1 and modulus >= 4")
-        self.n_esc = n_esc
-        self.modulus = modulus
-        self._last: list[int | None] = [None] * n_esc
-        self._counts: list[list[int]] = [[0, 0, 0, 0] for _ in range(n_esc)]
-
-    def observe(self, esc: int, step: int) -> StepEvent:
-        """Record a frame of ESC ``esc`` (1..n_esc) carrying ``step``; returns what it was."""
-        if not 1 <= esc <= self.n_esc:
-            raise ValueError(f"esc must be in 1..{self.n_esc}, got {esc}")
-        i = esc - 1
-        s = step % self.modulus
-        c = self._counts[i]
-        c[0] += 1
-        last = self._last[i]
-        if last is None:
-            self._last[i] = s
-            return StepEvent.FIRST
-        d = (s - last) % self.modulus
-        if d == 1:
-            self._last[i] = s
-            return StepEvent.NEXT
-        if d == 0:
-            c[2] += 1
-            return StepEvent.DUPLICATE
-        if d < self.modulus // 2:
-            c[1] += d - 1
-            self._last[i] = s
-            return StepEvent.GAP
-        c[3] += 1
-        return StepEvent.OUT_OF_ORDER
-
-    def last_step(self, esc: int) -> int | None:
-        """Newest step seen from ESC ``esc`` (modulo ``modulus``), or None."""
-        return self._last[esc - 1]
-
-    def counts(self, esc: int) -> StepCounts:
-        """Counters of ESC ``esc``."""
-        return StepCounts(*self._counts[esc - 1])
-
-    def totals(self) -> StepCounts:
-        """Counters summed over all ESCs."""
-        return StepCounts(*(sum(c[j] for c in self._counts) for j in range(4)))
-
-    def reset(self) -> None:
-        """Forget all history (e.g. after a reconnect)."""
-        self._last = [None] * self.n_esc
-        self._counts = [[0, 0, 0, 0] for _ in range(self.n_esc)]
-
-
-class StepCollector:
-    """Gathers one frame per ESC for an expected step (the lockstep gate).
-
-    ``offer(frame)`` keeps a frame whose step equals ``expected_step`` modulo 2**32 (the first one
-    per ESC wins; a repeat returns False) and ignores others. ``complete`` is True once all ESCs are
-    present; ``take()`` returns them ordered by ESC (tuple of length n_esc) and advances to the next
-    step. Use a StepTracker alongside to count what was ignored.
-    """
-
-    def __init__(self, expected_step: int, n_esc: int = N_ESC) -> None:
-        self.n_esc = n_esc
-        self.expected_step = _check_step(expected_step)
-        self._frames: list[EscFrame | None] = [None] * n_esc
-        self._n = 0
-
-    def offer(self, frame: EscFrame) -> bool:
-        """True if ``frame`` was kept for the expected step."""
-        if (frame.step - self.expected_step) % STEP_MODULUS != 0 or not 1 <= frame.esc <= self.n_esc:
-            return False
-        i = frame.esc - 1
-        if self._frames[i] is not None:
-            return False
-        self._frames[i] = frame
-        self._n += 1
-        return True
-
-    @property
-    def complete(self) -> bool:
-        return self._n == self.n_esc
-
-    def missing(self) -> tuple[int, ...]:
-        """ESC numbers not yet present for the expected step."""
-        return tuple(i + 1 for i, f in enumerate(self._frames) if f is None)
-
-    def take(self) -> tuple[EscFrame, ...]:
-        """The complete set, ordered by ESC; advances ``expected_step`` by one. Raises if incomplete."""
-        if not self.complete:
-            raise RuntimeError(f"step {self.expected_step} incomplete: missing ESCs {self.missing()}")
-        out = tuple(f for f in self._frames if f is not None)
-        self.reset(self.expected_step + 1)
-        return out
-
-    def reset(self, expected_step: int) -> None:
-        """Drop what was gathered and wait for ``expected_step``."""
-        self.expected_step = _check_step(expected_step)
-        self._frames = [None] * self.n_esc
-        self._n = 0
