@@ -1,0 +1,61 @@
+"""MAVLink 2 ground-station endpoint of the autopilot (PX4 conventions), driven by the autopilot loop.
+
+Inputs: UDP datagrams from ground stations and API clients; ``VehicleTelemetry`` snapshots from a
+``VehicleAPI``; the ``ParamStore``; the sim time ``now_s`` passed to ``poll``.
+Outputs: HEARTBEAT, telemetry streams, command acknowledgements, PARAM_VALUE, mission-protocol
+answers and STATUSTEXT on every link; calls to ``VehicleAPI`` for commands.
+
+Links (PX4 SITL's ports, px4-rc.mavlink): "gcs" bound on 127.0.0.1:18570 sending to 127.0.0.1:14550
+(QGroundControl, MAVProxy), "api" bound on 127.0.0.1:14580 sending to 127.0.0.1:14540 (MAVSDK,
+scripts). Each link learns its remote from the last datagram that carried a valid MAVLink message,
+so a client sending from another port gets its replies there. Loopback only unless
+``GcsConfig.allow_non_loopback``; multicast and broadcast addresses are always refused.
+
+Non-blocking: ``poll(now_s)`` reads what is pending (bounded per poll), dispatches each message
+through a table (message type -> handler, each guarded: an exception is counted, the link lives on),
+expires pending commands, sends a bounded number of PARAM_VALUE of any list transfer in progress, and
+sends the telemetry streams that are due at their rates in sim time. Nothing here reads the wall
+clock, so a test drives time explicitly and every run is deterministic.
+
+Encoding and decoding use pymavlink's generated MAVLink 2 classes (the ardupilotmega dialect, a
+superset of common that also holds ESC_TELEMETRY_1_TO_4/5_TO_8); the sockets are ours because no
+mavutil connection binds a fixed local port and sends to a default remote before a client appears.
+
+Modules (split as PX4 splits its mavlink module):
+
+- ``links``: ``LinkConfig``, ``GCS_LINK``, ``API_LINK``, the address rules, ``UdpLink`` (socket + encoder).
+- ``config``: ``GcsConfig`` (validated settings) and ``GcsStats`` (the counters).
+- ``endpoint``: ``GcsEndpoint``: poll loop, receiver and dispatch table, sequence tracking, stream
+  scheduling and the stream commands (message intervals, REQUEST_MESSAGE).
+- ``param_protocol``: PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET, PARAM_VALUE batching.
+- ``command_protocol``: COMMAND_LONG / COMMAND_INT / SET_MODE, the vehicle commands, ACKs, pending commands.
+- ``mission_ftp``: the empty mission protocol and the FTP NAK.
+- ``streams``: the stream table and the message builders (pure functions of a snapshot and the time).
+- ``statustext``: STATUSTEXT chunking and encoding, the state-change texts.
+
+See docs/gcs.md for the message list, the commands, the parameter encoding and client set-up.
+"""
+
+from __future__ import annotations
+
+from autopilot.gcs.command_protocol import PX4_FORCE_MAGIC
+from autopilot.gcs.config import GcsConfig, GcsStats
+from autopilot.gcs.endpoint import GcsEndpoint
+from autopilot.gcs.links import API_LINK, GCS_LINK, LinkConfig
+from autopilot.gcs.statustext import statustext_chunks
+from autopilot.gcs.streams import EARTH_RADIUS_M, STREAM_RATE_PARAMS, ned_to_global
+
+__all__ = [
+    "LinkConfig",
+    "GcsConfig",
+    "GcsStats",
+    "GcsEndpoint",
+    "GCS_LINK",
+    "API_LINK",
+    "PX4_FORCE_MAGIC",
+    "EARTH_RADIUS_M",
+    "STREAM_RATE_PARAMS",
+    "ned_to_global",
+]
+
+_statustext_chunks = statustext_chunks  # the name tests/test_gcs_endpoint.py imports (was private in gcs.py)

@@ -1,0 +1,412 @@
+"""``GcsEndpoint``: the links, the poll loop, the receiver and its dispatch table, the stream scheduler.
+
+Inputs: UDP datagrams (``UdpLink``); ``VehicleTelemetry`` snapshots from the ``VehicleAPI``; the
+``ParamStore``; the sim time ``now_s`` passed to ``poll``.
+Outputs: whatever the protocol handlers answer, the telemetry streams when they are due, STATUSTEXT.
+
+One ``poll(now_s)``: read what is pending on each link (bounded), parse it, drop what is not a valid
+message from someone else, learn the sender's address, count sequence gaps, and dispatch each message
+through a table (message type -> handler, each guarded: an exception is counted, the link lives on);
+then expire pending commands, send a batch of any parameter-list transfer, and send the streams that
+are due at their rates in sim time. Nothing here reads the wall clock.
+
+The handlers live with their protocol: ``param_protocol.ParamProtocol``,
+``command_protocol.CommandProtocol`` and ``mission_ftp.MissionFtp``; the stream messages are built by
+the pure builders of ``streams``; STATUSTEXT is encoded by ``statustext``. What stays here is what
+needs the endpoint's own state: the links, the clock, the telemetry snapshot of the poll, the stream
+schedule of each link, and the commands about the streams (MAV_CMD_SET/GET_MESSAGE_INTERVAL,
+MAV_CMD_REQUEST_MESSAGE).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+from collections.abc import Callable, Hashable
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from autopilot.gcs.command_protocol import (
+    Command,
+    CommandProtocol,
+    CommandReply,
+    as_int,
+    autopilot_version_message,
+    final,
+)
+from autopilot.gcs.config import GcsConfig, GcsStats
+from autopilot.gcs.links import UdpLink
+from autopilot.gcs.mission_ftp import MissionFtp
+from autopilot.gcs.param_protocol import ParamProtocol, param_value_message
+from autopilot.gcs.statustext import StateChangeReporter, StatustextEncoder
+from autopilot.gcs.streams import STREAM_RATE_PARAMS, STREAMS, StreamDef, StreamInputs, heartbeat
+from autopilot.params import ParamStore
+from autopilot.vehicle_api import CommandOutcome, VehicleAPI, VehicleTelemetry
+
+_log = logging.getLogger("autopilot.gcs")
+
+_STATUS_POLL_US = 20_000  # telemetry is read at least every 20 ms sim time to report state changes
+_REQUIRED_PARAMS = STREAM_RATE_PARAMS + ("SYS_FAILURE_EN", "SYS_FAIL_PWR", "MIS_TAKEOFF_ALT", "HOME_ALT_M")
+
+
+def _ignore(lk: UdpLink, m) -> None:
+    """Messages we accept silently: a ground station's HEARTBEAT (its address is learned already),
+    COMMAND_ACK and MISSION_ACK."""
+
+
+class GcsEndpoint:
+    """The autopilot's MAVLink ground-station endpoint.
+
+    Use: ``ep = GcsEndpoint(vehicle, params, GcsConfig())``, then ``ep.poll(now_s)`` every loop step
+    (sim time, seconds, non-decreasing; a jump backwards resets the stream schedules), ``ep.complete``
+    for commands the vehicle answered with ``PendingCommand``, ``ep.statustext`` for messages, and
+    ``ep.close()`` (or ``with GcsEndpoint(...) as ep``).
+    """
+
+    def __init__(self, vehicle: VehicleAPI, params: ParamStore, config: GcsConfig | None = None) -> None:
+        self._cfg = config or GcsConfig()
+        missing = [n for n in _REQUIRED_PARAMS if n not in params]
+        if missing:
+            raise KeyError(f"GcsEndpoint needs parameters {missing} (use autopilot.params.DEFAULT_PARAMS)")
+        self._vehicle = vehicle
+        self._params = params
+        self._stats = GcsStats()
+        self._links: dict[str, UdpLink] = {}
+        try:
+            for lc in self._cfg.links:
+                self._links[lc.name] = UdpLink(lc, self._cfg.system_id, self._cfg.component_id, self._stats)
+        except OSError:
+            self.close()
+            raise
+        self._now_us = 0
+        self._started = False
+        self._telemetry: VehicleTelemetry | None = None  # the last good snapshot
+        self._last_telemetry_us: int | None = None
+        self._earliest_due_us: float | None = None  # no stream is due before this sim time (None: rescan)
+        self._telemetry_ok = False
+        self._last_seq: dict[tuple[str, int, int], int] = {}
+        self._statustext_encoder = StatustextEncoder()
+        self._reporter = StateChangeReporter()
+        self._esc_count = 0
+        self._streams: dict[int, StreamDef] = {s.msg_id: s for s in STREAMS}
+        self._param_protocol = ParamProtocol(params, self._cfg, self._stats, self.statustext, self.send)
+        self._commands = CommandProtocol(
+            vehicle, params, self._cfg, self._stats, self._links, self.statustext, self._handler_error,
+            clock=lambda: self._now_us, telemetry=lambda: self._telemetry,
+        )
+        self._commands.register(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, self._cmd_set_message_interval)
+        self._commands.register(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, self._cmd_get_message_interval)
+        self._commands.register(mavlink.MAV_CMD_REQUEST_MESSAGE, self._cmd_request_message)
+        mission_ftp = MissionFtp(self._cfg, self._stats, self.statustext)
+        self._handlers: dict[str, Callable[[UdpLink, object], None]] = {
+            "HEARTBEAT": _ignore,
+            "PARAM_REQUEST_LIST": self._param_protocol.on_request_list,
+            "PARAM_REQUEST_READ": self._param_protocol.on_request_read,
+            "PARAM_SET": self._param_protocol.on_set,
+            "COMMAND_LONG": self._commands.on_command_long,
+            "COMMAND_INT": self._commands.on_command_int,
+            "COMMAND_ACK": _ignore,
+            "SET_MODE": self._commands.on_set_mode,
+            "MISSION_REQUEST_LIST": mission_ftp.on_mission_request_list,
+            "MISSION_CLEAR_ALL": mission_ftp.on_mission_clear_all,
+            "MISSION_COUNT": mission_ftp.on_mission_count,
+            "MISSION_REQUEST_INT": mission_ftp.on_mission_request,
+            "MISSION_REQUEST": mission_ftp.on_mission_request,
+            "MISSION_ACK": _ignore,
+            "FILE_TRANSFER_PROTOCOL": mission_ftp.on_ftp,
+        }
+        params.subscribe(self._on_param_changed)
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def config(self) -> GcsConfig:
+        return self._cfg
+
+    @property
+    def params(self) -> ParamStore:
+        """The parameter store served over MAVLink."""
+        return self._params
+
+    @property
+    def stats(self) -> GcsStats:
+        """A copy of the counters."""
+        return copy.deepcopy(self._stats)
+
+    def link_names(self) -> tuple[str, ...]:
+        return tuple(self._links)
+
+    def local_address(self, link: str) -> tuple[str, int]:
+        """The bound (host, port) of ``link`` (useful with bind_port 0)."""
+        return self._links[link].sock.getsockname()
+
+    def remote_address(self, link: str) -> tuple[str, int]:
+        """Where ``link`` currently sends: the default remote, or the last client heard from."""
+        return self._links[link].remote
+
+    def message_interval_us(self, link: str, msg_id: int) -> int:
+        """Effective interval of stream ``msg_id`` on ``link``: > 0 us, -1 disabled, 0 not a stream."""
+        if msg_id not in self._streams:
+            return 0
+        iv = self._interval_us(self._links[link], msg_id)
+        return -1 if iv is None else iv
+
+    def pending_tokens(self) -> tuple[Hashable, ...]:
+        return self._commands.pending_tokens()
+
+    def close(self) -> None:
+        """Close all sockets (idempotent)."""
+        for lk in self._links.values():
+            lk.close()
+
+    def __enter__(self) -> GcsEndpoint:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def send(self, msg, link: str | None = None) -> None:
+        """Send a pymavlink message on ``link``, or on every link if None."""
+        for lk in self._targets(link):
+            lk.send(msg)
+
+    def statustext(self, severity: int, text: str, link: str | None = None) -> None:
+        """Send STATUSTEXT on every link (or ``link``); texts over 50 bytes go in chunks with a
+        shared non-zero id and chunk_seq 0, 1, ... as MAVLink 2 specifies."""
+        for msg in self._statustext_encoder.messages(severity, text):
+            for lk in self._targets(link):
+                lk.send(msg)
+        self._stats.statustexts_sent += 1
+
+    def complete(self, token: Hashable, result: int, text: str = "") -> bool:
+        """Send the final COMMAND_ACK of a command the vehicle answered with ``PendingCommand``.
+
+        Returns False (and counts a late completion) if the token is unknown, e.g. already timed out.
+        """
+        return self._commands.complete(token, result, text)
+
+    def poll(self, now_s: float) -> None:
+        """Read everything pending, dispatch it, and send whatever is due at ``now_s`` (sim time, s)."""
+        if not math.isfinite(now_s):
+            raise ValueError(f"now_s must be finite, got {now_s!r}")
+        now_us = int(round(now_s * 1e6))
+        if self._started and now_us < self._now_us:
+            self._stats.time_resets += 1
+            for lk in self._links.values():
+                lk.next_due_us.clear()
+            self._commands.restart_timeouts(now_us)
+            self._last_telemetry_us = None
+            self._earliest_due_us = None
+        self._now_us = now_us
+        self._started = True
+        for lk in self._links.values():
+            for data, addr in lk.receive(self._cfg.max_datagrams_per_poll, self._cfg.allow_non_loopback):
+                self._handle_datagram(lk, data, addr)
+        self._commands.expire(self._now_us)
+        for lk in self._links.values():
+            self._param_protocol.send_batch(lk)
+        self._send_streams()
+
+    # ------------------------------------------------------------------ receive and dispatch
+    def _targets(self, link: str | None) -> list[UdpLink]:
+        return list(self._links.values()) if link is None else [self._links[link]]
+
+    def _handle_datagram(self, lk: UdpLink, data: bytes, addr: tuple[str, int]) -> None:
+        self._earliest_due_us = None  # whatever it carries may change stream rates or intervals
+        try:
+            msgs = lk.mav.parse_buffer(data) or []
+        except Exception as exc:  # noqa: BLE001 - a parser failure must not kill the link
+            self._handler_error("parser", exc)
+            msgs = []
+        if lk.mav.buf_len() > 0:
+            self._stats.rx_truncated += 1
+        lk.reset_parser()
+        valid = []
+        for m in msgs:
+            mtype = m.get_type()
+            if mtype == "BAD_DATA":
+                self._stats.rx_bad_data += 1
+                if "CRC" in str(getattr(m, "reason", "")):
+                    self._stats.rx_bad_crc += 1
+                continue
+            if mtype.startswith("UNKNOWN_"):
+                self._stats.rx_unknown_messages += 1
+                continue
+            if m.get_srcSystem() == self._cfg.system_id:
+                self._stats.rx_own_sysid += 1
+                continue
+            valid.append(m)
+        if valid:
+            lk.remote = (addr[0], addr[1])
+            lk.remote_learned = True
+        for m in valid:
+            self._stats.rx_messages += 1
+            self._track_sequence(lk, m)
+            handler = self._handlers.get(m.get_type())
+            if handler is None:
+                self._stats.unhandled_messages += 1
+                continue
+            try:
+                handler(lk, m)
+            except Exception as exc:  # noqa: BLE001 - one bad message cannot kill the link
+                self._handler_error(m.get_type(), exc)
+
+    def _handler_error(self, where: str, exc: BaseException) -> None:
+        self._stats.handler_errors += 1
+        self._stats.last_handler_error = f"{where}: {type(exc).__name__}: {exc}"
+        _log.debug("GCS handler error in %s", where, exc_info=exc)
+
+    def _track_sequence(self, lk: UdpLink, m) -> None:
+        """Sequence numbers run per sender and per link (two ground stations may share sysid 255)."""
+        key = (lk.name, m.get_srcSystem(), m.get_srcComponent())
+        seq = m.get_seq()
+        last = self._last_seq.get(key)
+        self._last_seq[key] = seq
+        if last is None:
+            return
+        if seq == last:
+            self._stats.seq_duplicates += 1
+            return
+        gap = (seq - last - 1) % 256
+        if gap:
+            self._stats.seq_gaps[key[1]] = self._stats.seq_gaps.get(key[1], 0) + gap
+
+    # ------------------------------------------------------------------ stream scheduling
+    def _on_param_changed(self, name: str, value: float) -> None:
+        if name in STREAM_RATE_PARAMS:
+            for lk in self._links.values():
+                for msg_id, s in self._streams.items():
+                    if s.rate_param == name:
+                        lk.next_due_us.pop(msg_id, None)
+
+    def _interval_us(self, lk: UdpLink, msg_id: int) -> int | None:
+        """Interval of a stream on a link in us, None if disabled."""
+        override = lk.interval_override_us.get(msg_id)
+        if override is not None:
+            return None if override < 0 else override
+        s = self._streams[msg_id]
+        hz = s.fixed_hz if s.rate_param is None else float(self._params.get(s.rate_param))
+        if not hz > 0.0:
+            return None
+        return max(1, int(round(1e6 / hz)))
+
+    def _fetch_telemetry(self) -> VehicleTelemetry | None:
+        """A fresh snapshot (at most one vehicle call per poll), or None if the vehicle failed to
+        give one now (counted; the last good snapshot stays in ``self._telemetry`` for HEARTBEAT)."""
+        if self._last_telemetry_us == self._now_us:
+            return self._telemetry if self._telemetry_ok else None
+        self._last_telemetry_us = self._now_us
+        try:
+            tel = self._vehicle.telemetry()
+            if not isinstance(tel, VehicleTelemetry):
+                raise TypeError(f"vehicle.telemetry() returned {type(tel).__name__}")
+        except Exception as exc:  # noqa: BLE001 - keep the link (and heartbeat) alive
+            self._stats.telemetry_errors += 1
+            self._handler_error("telemetry", exc)
+            self._telemetry_ok = False
+            return None
+        self._telemetry_ok = True
+        self._telemetry = tel
+        if self._cfg.auto_statustext:
+            for severity, text in self._reporter.update(tel):
+                self.statustext(severity, text)
+        return tel
+
+    def _build_stream(self, msg_id: int, tel: VehicleTelemetry) -> list:
+        """The messages of stream ``msg_id`` now; a stream that counts ESC messages takes the next count."""
+        s = self._streams[msg_id]
+        count = (self._esc_count + 1) & 0xFFFF if s.counts_esc else self._esc_count
+        inputs = StreamInputs(self._stats.rx_messages, sum(self._stats.seq_gaps.values()), self._stats.rx_bad_data,
+                              count)
+        msgs = s.build(tel, self._now_us, inputs)
+        self._esc_count = count
+        return msgs
+
+    def _send_streams(self) -> None:
+        now = self._now_us
+        if self._earliest_due_us is not None and now < self._earliest_due_us:
+            return  # nothing due (the common poll): skip the scan of every stream on every link
+        due: list[tuple[UdpLink, int]] = []
+        earliest = math.inf
+        for lk in self._links.values():
+            for msg_id in self._streams:
+                interval = self._interval_us(lk, msg_id)
+                if interval is None:
+                    continue
+                nxt = lk.next_due_us.get(msg_id)
+                if nxt is None:
+                    # Streams start together and stay in phase: the telemetry snapshot they share is taken
+                    # once per poll that has anything due, so in-phase streams cost one snapshot per period.
+                    nxt = now
+                    lk.next_due_us[msg_id] = nxt
+                if now >= nxt:
+                    due.append((lk, msg_id))
+                    nxt += interval
+                    nxt = nxt if nxt > now else now + interval
+                    lk.next_due_us[msg_id] = nxt
+                earliest = min(earliest, nxt)
+        stale = self._last_telemetry_us is None or now - self._last_telemetry_us >= _STATUS_POLL_US
+        if self._cfg.auto_statustext:
+            earliest = min(earliest, now + _STATUS_POLL_US if stale else self._last_telemetry_us + _STATUS_POLL_US)
+        # Valid until something changes the schedule: a datagram (rates, intervals, commands) or a time reset.
+        self._earliest_due_us = earliest
+        if not due and not (self._cfg.auto_statustext and stale):
+            return
+        tel = self._fetch_telemetry()
+        built: dict[int, list] = {}
+        for lk, msg_id in due:
+            if msg_id not in built:
+                if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+                    built[msg_id] = heartbeat(self._telemetry, now)
+                elif tel is None:
+                    built[msg_id] = []
+                else:
+                    try:
+                        built[msg_id] = self._build_stream(msg_id, tel)
+                    except Exception as exc:  # noqa: BLE001 - a bad value in one stream must not stop the others
+                        self._handler_error(f"stream {msg_id}", exc)
+                        built[msg_id] = []
+            for msg in built[msg_id]:
+                lk.send(msg)
+
+    # ------------------------------------------------------------------ commands about the streams
+    def _cmd_set_message_interval(self, lk: UdpLink, cmd: Command) -> CommandReply:
+        msg_id = as_int(cmd.p[0])
+        if msg_id not in self._streams:
+            return final(mavlink.MAV_RESULT_DENIED, f"set message interval: message {cmd.p[0]:g} is not a stream")
+        interval = cmd.p[1]
+        if as_int(interval) == -1:
+            lk.interval_override_us[msg_id] = -1
+        elif as_int(interval) == 0:
+            lk.interval_override_us.pop(msg_id, None)
+        elif math.isfinite(interval) and interval > 0:
+            lk.interval_override_us[msg_id] = max(1, int(round(interval)))
+        else:
+            return final(mavlink.MAV_RESULT_DENIED, f"set message interval: bad interval {interval:g} us")
+        lk.next_due_us.pop(msg_id, None)
+        return final(mavlink.MAV_RESULT_ACCEPTED)
+
+    def _cmd_get_message_interval(self, lk: UdpLink, cmd: Command) -> CommandReply:
+        msg_id = as_int(cmd.p[0])
+        if msg_id is None or not 0 <= msg_id < 2**24:
+            return final(mavlink.MAV_RESULT_DENIED, f"get message interval: bad message id {cmd.p[0]:g}")
+        interval = self.message_interval_us(lk.name, msg_id)
+        return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), [mavlink.MAVLink_message_interval_message(msg_id, interval)]
+
+    def _cmd_request_message(self, lk: UdpLink, cmd: Command) -> CommandReply:
+        msg_id = as_int(cmd.p[0])
+        if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), [autopilot_version_message(self._cfg)]
+        if msg_id == mavlink.MAVLINK_MSG_ID_PARAM_VALUE:
+            index = as_int(cmd.p[1])
+            if index is None or not 0 <= index < self._params.count:
+                return final(mavlink.MAV_RESULT_DENIED, f"request message: no parameter index {cmd.p[1]:g}")
+            return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), [param_value_message(self._params, index)]
+        if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), heartbeat(self._telemetry, self._now_us)
+        if msg_id in self._streams:
+            tel = self._fetch_telemetry()
+            if tel is None:
+                return final(mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "request message: no telemetry now")
+            return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), self._build_stream(msg_id, tel)
+        return final(mavlink.MAV_RESULT_DENIED, f"request message: message {cmd.p[0]:g} not available")
