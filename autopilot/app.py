@@ -5,9 +5,9 @@ Inputs:  HIL link (MAVLink over TCP, client of the plant's 127.0.0.1:4560): ODOM
          plant's hub 127.0.0.1:4561): ESCi_Status every step, ESCi_Electrical at 10 Hz.
 Outputs: six ESCi_Command frames per step (u rad/s^2 and the step they are for); HEARTBEATs and
          relayed MAV_CMD_INJECT_FAILURE on the HIL link.
-Cores:   FaultDetector (ESC telemetry + own commands -> FailureStatus), HoverController (rho
-         scheduler, LPV model, reference compensation, MPC), and, once a ground station is
-         attached, the commander and the GCS endpoint.
+Core:    ``autopilot.core.FlightCore`` (fault detector, input limits, controller, commander): the shell
+         turns a complete step of messages into (t, x, ESC report), calls ``core.step`` once, sends the
+         commands it returns, and hands the step's events to ``on_event`` (the GCS endpoint's STATUSTEXT).
 
 Step k is identified by ODOMETRY.time_usec = k * 1000 (1 ms steps, simulated time). The autopilot
 acts when it has the ODOMETRY and the six ESC statuses of step k, and always answers the newest
@@ -27,15 +27,14 @@ import sys
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import can
 import numpy as np
 
-from autopilot.commander import Commander, CommanderOutput, flight_step
-from autopilot.controller import ControlOutput, HoverController
+from autopilot.core import FlightCore
 from evtol.frames import plant_to_design
-from evtol.messages import FailureStatus
+from evtol.messages import N_ROTORS, STEP_S, STEP_US, EscTelemetry, FlightEvent
 from evtol.wire import hil
 from evtol.wire.busy_poll import DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
 from evtol.wire.busy_poll import BusyPoll
@@ -44,31 +43,11 @@ from evtol.wire.can_tcp import TcpCanBus
 from evtol.wire.hil import mavlink
 from evtol.wire.motor_bus import EscCommand, EscElectrical, EscStatus, MotorBusCodec, StepTracker
 
-DT_US = 1000
-_NO_TORQUE = np.full(6, np.nan)  # the applied torque is not in ESC telemetry (EscReport.u_applied_rad_s2)
-_NO_TORQUE.flags.writeable = False
-
 
 class LinkState(enum.Enum):
     CONNECTING = "connecting"
     CONNECTED = "connected"
     FAILSAFE = "failsafe"  # the plant link was lost; retrying
-
-
-@dataclass(frozen=True)
-class EscReport:
-    """ESC telemetry as the detector sees it (the EscTelemetry protocol of sitl.plant_core).
-
-    rotor_speed_rad_s is the speed the ESC reported one step earlier, i.e. while it applied the
-    torque whose power it reports now (so power = I_p u n holds within one report). u_applied is
-    unknown to the autopilot (NaN): an ESC reports speed and power, not the torque it applied.
-    """
-
-    step: int
-    rotor_speed_rad_s: np.ndarray
-    power_W: np.ndarray
-    u_applied_rad_s2: np.ndarray
-    flags: np.ndarray
 
 
 @dataclass
@@ -85,7 +64,6 @@ class AutopilotCounters:
     last_step: int = -1
     restarts: int = 0
     core_errors: int = 0
-    events: list = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -101,35 +79,28 @@ class AutopilotOptions:
     busy_poll_s: float = DEFAULT_BUSY_POLL_S
 
 
-def _flying(x: np.ndarray, controller: HoverController) -> bool:
-    """The first state looks like steady flight (air start): rotors near hover speed, not on a gear."""
-    n_h = controller.airframe.hover_speed_rad_s
-    return bool(np.mean(x[12:18]) > 0.7 * n_h)
+@dataclass(frozen=True)
+class LinkStatus:
+    """The shell's side of what a ground station sees: the plant link, the loop load, ESC electricals."""
 
-
-class StatusSource:
-    """Protocol of the fault detector: update(t_s, u_cmd_prev (6,), telemetry) -> FailureStatus."""
-
-    def update(self, t_s: float, u_cmd_prev: np.ndarray, telemetry) -> FailureStatus:  # pragma: no cover
-        raise NotImplementedError
+    state: LinkState
+    load_fraction: float
+    electrical: dict[int, EscElectrical]
 
 
 class Autopilot:
-    """Links + cores. ``run()`` loops until the plant is gone for longer than the reconnect timeout."""
+    """Links + the flight core. ``run()`` loops until the plant is gone for longer than the reconnect timeout.
 
-    def __init__(self, controller: HoverController, detector: StatusSource, opts: AutopilotOptions,
-                 on_step: Callable[[float, np.ndarray, FailureStatus, ControlOutput], np.ndarray | None] | None = None,
-                 on_poll: Callable[[float], None] | None = None, commander: Commander | None = None,
-                 on_event: Callable[[str, int], None] | None = None) -> None:
-        self.controller = controller
-        self.commander = commander
-        #: Builds a fresh commander when the plant restarts its simulation (None: keep the same one).
-        self.make_commander: Callable[[], Commander] | None = None
+    ``on_event(FlightEvent)`` receives every event of every step (the ground-station endpoint's STATUSTEXT);
+    ``on_poll(clock_s)`` is called between steps (the endpoint's poll).
+    """
+
+    def __init__(self, core: FlightCore, opts: AutopilotOptions,
+                 on_poll: Callable[[float], None] | None = None,
+                 on_event: Callable[[FlightEvent], None] | None = None) -> None:
+        self.core = core
         self.on_event = on_event
-        self.last_commander: CommanderOutput | None = None
-        self.detector = detector
         self.opts = opts
-        self.on_step = on_step
         self.on_poll = on_poll
         self.codec = MotorBusCodec()
         self.tracker = StepTracker()
@@ -139,26 +110,21 @@ class Autopilot:
         self.can: TcpCanBus | None = None
         self._odom: dict[int, object] = {}
         self._status: dict[int, dict[int, EscStatus]] = {}
-        self._n_prev: np.ndarray | None = None
-        self._u_prev = np.full(6, controller.airframe.hover_input_rad_s2)
-        self.status = FailureStatus()
         self.now_s = 0.0
         self.electrical: dict[int, EscElectrical] = {}
-        self.last_output: ControlOutput | None = None
-        self.last_x: np.ndarray | None = None
-        self.last_power: np.ndarray | None = None
-        self.last_flags: np.ndarray | None = None
-        self.load_fraction = 0.0  # controller wall time per step / step period (an EMA)
+        self.load_fraction = 0.0  # flight-core wall time per step / step period (an EMA)
         self._relay: dict[int, Callable[[int], None]] = {}
         self._lost_since: float | None = None
         self._sel: tuple[selectors.BaseSelector, selectors.BaseSelector] | None = None  # (HIL, CAN)
         self.busy_poll = BusyPoll(opts.busy_poll_s)
-        self._u_wire_max = self.codec.signal_range(EscCommand, "u_rad_s2")[1]
+        self._u_sent: np.ndarray | None = None  # the commands of the last step, for a repeated step
         self._last_poll_wall = 0.0
         self._gcs_clock = 0.0
         self._gcs_sim_ref = 0.0
-        self._first_state_seen = False
-        self._n_detector_events = 0
+
+    def link_status(self) -> LinkStatus:
+        """The plant link's state, the loop load and the latest ESC electricals (for the ground station)."""
+        return LinkStatus(self.link_state, float(min(1.0, max(0.0, self.load_fraction))), dict(self.electrical))
 
     def log(self, text: str) -> None:
         if not self.opts.quiet:
@@ -180,7 +146,6 @@ class Autopilot:
         self.tracker.reset()
         self._odom.clear()
         self._status.clear()
-        self._n_prev = None
         self.link_state = LinkState.CONNECTED
         self._lost_since = None
         self.log("connected to the plant")
@@ -244,7 +209,7 @@ class Autopilot:
         for m in self.hil.poll(0.0):
             t = m.get_type()
             if t == "ODOMETRY":
-                self._odom[int(m.time_usec) // DT_US] = m
+                self._odom[int(m.time_usec) // STEP_US] = m
             elif t == "COMMAND_ACK":
                 cb = self._relay.pop(m.command, None)
                 if cb is not None:
@@ -277,78 +242,40 @@ class Autopilot:
         return k, odom, statuses
 
     def _restart(self) -> None:
-        """The plant's clock went back: a new simulation. Start the flight cores afresh."""
-        self.log("plant time went back: a new simulation; resetting commander, controller and detector")
+        """The plant's clock went back: a new simulation. Start the flight core afresh."""
+        self.log("plant time went back: a new simulation; resetting the flight core")
         self.counters.restarts += 1
-        if self.make_commander is not None:
-            self.commander = self.make_commander()
-        self.controller.reset()
-        if hasattr(self.detector, "reset"):
-            self.detector.reset()
-        self._n_detector_events = len(getattr(self.detector, "events", ()))
-        self._first_state_seen = False
-        self._u_prev = np.full(6, self.controller.airframe.hover_input_rad_s2)
+        self.core.reset()
         self.counters.last_step = -1
         self._gcs_sim_ref = 0.0
 
     def _control(self, k: int, odom, statuses: dict[int, EscStatus]) -> None:
         t0 = time.perf_counter()
-        if k == self.counters.last_step:
+        if k == self.counters.last_step and self._u_sent is not None:
             # The plant published step k again (its resend after RESEND_AFTER_S without our commands,
             # e.g. while this process was busy): answer with the same commands. Stepping the flight
-            # cores twice for one step would advance their clocks and break lockstep determinism.
+            # core twice for one step would advance its clocks and break lockstep determinism.
             self.counters.repeated_steps += 1
-            self._send(k, self._u_prev)
+            self._send(k, self._u_sent)
             return
-        if k * DT_US * 1e-6 < self.now_s:
+        t_s = k * STEP_S
+        if t_s < self.now_s:
             self._restart()
-        esc = [statuses[i] for i in range(1, 7)]
+        esc = [statuses[i] for i in range(1, N_ROTORS + 1)]
         n = np.array([e.rotor_speed_rad_s for e in esc])
-        power = np.array([e.power_W for e in esc])
-        flags = np.array([e.flags for e in esc])
-        self.now_s = k * DT_US * 1e-6
+        report = EscTelemetry(k, n, np.array([e.power_W for e in esc]), np.array([e.flags for e in esc]))
+        self.now_s = t_s
         x = plant_to_design(hil.plant_state_from_odometry(odom, n))
-        report = EscReport(k, self._n_prev if self._n_prev is not None else n, power, _NO_TORQUE, flags)
-        self._n_prev = n
-        self.status = self.detector.update(self.now_s, self._u_prev, report if k > 0 else None)
-        events = getattr(self.detector, "events", None)
-        if events is not None and len(events) > self._n_detector_events:
-            for ev in events[self._n_detector_events :]:
-                self.log(ev.text)
-                if self.on_event is not None:
-                    self.on_event(ev.text, mavlink.MAV_SEVERITY_CRITICAL if ev.kind == "lost" else
-                                  mavlink.MAV_SEVERITY_WARNING)
-            self._n_detector_events = len(events)
-        if self.commander is None:
-            out = self.controller.update(x, self.status)
-            u = out.u
-        else:
-            if not self._first_state_seen:
-                self._first_state_seen = True
-                if not self.commander.armed and _flying(x, self.controller):
-                    res = self.commander.start_in_air(self.now_s, x)
-                    self.log(f"air start: {res.reason}")
-            fs = flight_step(self.commander, self.controller, self.now_s, x, self.status, self._u_prev)
-            self.last_commander = fs.commander
-            for ev in fs.commander.events:
-                self.log(ev)
-                if self.on_event is not None:
-                    self.on_event(ev, mavlink.MAV_SEVERITY_WARNING if "failure" in ev else mavlink.MAV_SEVERITY_INFO)
-            out = fs.control if fs.control is not None else self.last_output
-            u = fs.u
-        if self.on_step is not None and out is not None:
-            override = self.on_step(self.now_s, x, self.status, out)
-            if override is not None:
-                u = override
-        if out is not None:
-            self.last_output = out
-        self.last_x = x
-        self.last_power = power
-        self.last_flags = flags
-        self._u_prev = self._send(k, u)
+        out = self.core.step(t_s, x, report)
+        self._send(k, out.u)
+        self._u_sent = out.u
+        for ev in out.events:
+            self.log(ev.text)
+            if self.on_event is not None:
+                self.on_event(ev)
         self.counters.steps += 1
         self.counters.last_step = k
-        self.load_fraction = 0.99 * self.load_fraction + 0.01 * (time.perf_counter() - t0) / (DT_US * 1e-6)
+        self.load_fraction = 0.99 * self.load_fraction + 0.01 * (time.perf_counter() - t0) / STEP_S
 
     def _poll_gcs(self) -> None:
         """Poll the ground-station endpoint on a monotonic clock that follows simulated time while the
@@ -362,14 +289,11 @@ class Autopilot:
         self._last_poll_wall = wall
         self.on_poll(self._gcs_clock)
 
-    def _send(self, k: int, u: np.ndarray) -> np.ndarray:
-        """The six ESC commands of step k (finite, never negative: NaN, inf and negatives go out as 0,
-        values above the wire range as its maximum); returns what was sent (6,)."""
-        hi = self._u_wire_max
-        sent = [(v if v < hi else hi) if 0.0 < v < math.inf else 0.0 for v in np.asarray(u, dtype=float).tolist()]
+    def _send(self, k: int, u: np.ndarray) -> None:
+        """The six ESC commands of step k: ``u`` (6,) as the flight core made them (finite, >= 0, inside the
+        wire range, which ``python -m autopilot`` gives the core as its ``command_max_rad_s2``)."""
         enc = self.codec.encode
-        self.can.send_batch([enc(EscCommand(i, v, k)) for i, v in enumerate(sent, 1)])
-        return np.array(sent)
+        self.can.send_batch([enc(EscCommand(i, v, k)) for i, v in enumerate(u.tolist(), 1)])
 
     def run(self, max_wall_s: float = math.inf) -> int:
         wall0 = time.monotonic()
@@ -405,7 +329,8 @@ class Autopilot:
                         self.log(f"flight-core error at step {ready[0]}: {exc!r}; holding the last command")
                         if self.counters.core_errors == 1:
                             traceback.print_exc(file=sys.stderr)
-                        self._send(ready[0], self._u_prev)
+                        held = self._u_sent if self._u_sent is not None else np.zeros(N_ROTORS)
+                        self._send(ready[0], held)
                     if self.on_poll is not None and self.counters.steps % self.opts.gcs_poll_every == 0:
                         self._poll_gcs()
                     if self.now_s - last_hb >= 1.0:

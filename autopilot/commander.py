@@ -52,31 +52,32 @@ from __future__ import annotations
 import enum
 import math
 import numbers
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from autopilot.controller import ControlOutput, HoverController
+from autopilot.control import HoldPoint
+from autopilot.params import check_tunables, tunable
 from autopilot.vehicle_api import FlightMode
 from evtol.airframe import Airframe
-from evtol.frames import N_DESIGN_STATES, X_DX, X_DY, X_DZ, X_VZ, X_YAW
-from evtol.messages import HEALTHY, N_ROTORS, FailureStatus
+from evtol.frames import N_DESIGN_STATES, X_DX, X_DY, X_DZ, X_ROTOR, X_VZ, X_YAW, all_finite
+from evtol.messages import HEALTHY, N_ROTORS, FailureStatus, FlightEvent, Severity
 
 __all__ = [
     "Phase",
     "LandedState",
     "CommanderConfig",
     "CommandResult",
-    "HoldPoint",
-    "CommanderOutput",
+        "CommanderOutput",
     "CommanderCounters",
     "Commander",
-    "FlightStep",
-    "flight_step",
     "profile_step",
 ]
+
+_new_object = object.__new__
+_object_setattr = object.__setattr__
 
 
 class Phase(enum.Enum):
@@ -140,15 +141,19 @@ def _positive(name: str, v: float, allow_zero: bool = False) -> None:
 
 @dataclass(frozen=True)
 class CommanderConfig:
-    """Tunables of the flight phases. Names carry units; the MAVLink parameter each mirrors is given.
+    """Tunables of the flight phases. Names carry units; four are MAVLink parameters (``tunable``), and
+    ``vz_gain_1_s`` / ``reference_tau_s`` mirror the controller's RC_A16 / RC_TAU (the flight core sets them).
 
     Defaults are chosen for the 2268 kg aircraft (docs/flight_phases.md says why).
     """
 
-    takeoff_speed_m_s: float = 1.0  # TKO_SPEED_M_S
-    land_speed_m_s: float = 0.5  # LND_SPEED_M_S
-    land_disarm_s: float = 2.0  # LND_DISARM_S: disarm this long after touchdown (0 = stay armed)
-    default_takeoff_altitude_m: float = 10.0  # MIS_TAKEOFF_ALT (set_mode(TAKEOFF) uses it)
+    takeoff_speed_m_s: float = tunable(1.0, "TKO_SPEED_M_S", "m/s", 0.1, 5.0, "Climb speed during takeoff")
+    land_speed_m_s: float = tunable(0.5, "LND_SPEED_M_S", "m/s", 0.1, 3.0, "Descent speed during landing")
+    land_disarm_s: float = tunable(2.0, "LND_DISARM_S", "s", 0.0, 60.0,
+                                   "Disarm this long after touchdown is detected (0 disables auto-disarm)")
+    default_takeoff_altitude_m: float = tunable(
+        10.0, "MIS_TAKEOFF_ALT", "m", 0.5, 300.0,
+        "Takeoff altitude above home when MAV_CMD_NAV_TAKEOFF gives none (PX4 name; MAVSDK reads it)")
     max_takeoff_altitude_m: float = 300.0
     #: Acceleration limit of the vertical profile, m/s^2 (0.05 g: gentle for passengers).
     vertical_accel_m_s2: float = 0.5
@@ -193,6 +198,7 @@ class CommanderConfig:
     max_dt_s: float = 0.05
 
     def __post_init__(self) -> None:
+        check_tunables(self)
         for name in (
             "takeoff_speed_m_s", "land_speed_m_s", "default_takeoff_altitude_m", "max_takeoff_altitude_m",
             "vertical_accel_m_s2", "spool_rate_rad_s2", "speed_loop_gain_1_s", "spoolup_timeout_s",
@@ -223,22 +229,13 @@ class CommandResult(NamedTuple):
     reason: str
 
 
-class HoldPoint(NamedTuple):
-    """The controller's hold point, in ``HoverController.set_hold`` argument order (Table 3 x10, x11, x12, x9)."""
-
-    east_m: float
-    north_m: float
-    up_m: float
-    yaw_rad: float
-
-
 @dataclass(frozen=True)
 class CommanderOutput:
     """One step's decision. ``u`` (6,) rad/s^2 to send, or None: run the controller at ``hold``.
 
     ``profile_up_m`` / ``profile_vz_m_s``: the vertical setpoint profile (NaN when not flying);
     ``target_up_m``: where it is going (NaN while descending to touchdown or not flying).
-    ``events``: texts for STATUSTEXT (phase changes, failures reported, refusals are not here).
+    ``events``: FlightEvents for STATUSTEXT (phase changes, failures reported; refusals are not here).
     """
 
     u: np.ndarray | None
@@ -253,7 +250,7 @@ class CommanderOutput:
     profile_up_m: float
     profile_vz_m_s: float
     target_up_m: float
-    events: tuple[str, ...] = ()
+    events: tuple[FlightEvent, ...] = ()
 
 
 @dataclass
@@ -326,7 +323,7 @@ class Commander:
         self._disarm_at: float | None = None
         self._land_since: float | None = None
         self._reset_pending = False
-        self._events: list[str] = []
+        self._events: list[FlightEvent] = []
 
     # ---- read-only views ------------------------------------------------------------------------
     @property
@@ -366,7 +363,7 @@ class Commander:
                 return self._refuse(f"arming refused: {why}")
         x = self._x
         self.home = None if x is None else HoldPoint(float(x[X_DX]), float(x[X_DY]), float(x[X_DZ]), float(x[X_YAW]))
-        self._n_ref = np.zeros(N_ROTORS) if x is None else np.maximum(x[12:18], 0.0).copy()
+        self._n_ref = np.zeros(N_ROTORS) if x is None else np.maximum(x[X_ROTOR], 0.0).copy()
         self._enter(Phase.ARMED_IDLE, now_s, "armed")
         self._n_goal = self.config.idle_speed_fraction * self._n_h
         p = self.config.preflight_disarm_s
@@ -506,7 +503,7 @@ class Commander:
             if u_prev.shape != (N_ROTORS,):
                 raise ValueError(f"u_prev must have shape ({N_ROTORS},), got {u_prev.shape}")
         if self._prev_valid:
-            if u_prev is not None and np.all(np.isfinite(u_prev)):
+            if u_prev is not None and all_finite(u_prev):
                 self._last_good_u = u_prev.copy()
             elif self._last_u is not None:
                 self._last_good_u = self._last_u.copy()
@@ -522,9 +519,10 @@ class Commander:
             # Report a new failed motor or a clear; small moves of the fraction (the detector's probe
             # pulses, estimate refinements) are the detector's to report, not a phase event.
             if status.failed and status.motor != self._status.motor:
-                self._events.append(f"motor {status.motor} failure reported: {100 * status.power_fraction:.0f}% left")
+                self._event(now_s, f"motor {status.motor} failure reported: {100 * status.power_fraction:.0f}% left",
+                            Severity.WARNING)
             elif not status.failed and self._status.failed:
-                self._events.append("motor failure cleared")
+                self._event(now_s, "motor failure cleared", Severity.WARNING)
             self._status = status
 
         # Timers and link supervision.
@@ -560,21 +558,16 @@ class Commander:
             hold = HoldPoint(self._hold.east_m, self._hold.north_m, self._pos + lead, self._hold.yaw_rad)
         events = tuple(self._events)
         self._events.clear()
-        return CommanderOutput(
-            u=u,
-            hold=hold,
-            reset_controller=reset,
-            phase=self.phase,
-            flight_mode=self.phase.flight_mode,
-            landed_state=self.landed_state(),
-            armed=self.armed,
-            system_status=self.system_status(),
-            failure=self._status,
-            profile_up_m=self._pos if flying else math.nan,
-            profile_vz_m_s=self._vel if flying else math.nan,
-            target_up_m=(self._target if (flying and self._target is not None) else math.nan),
-            events=events,
-        )
+        # CommanderOutput(...) without the frozen dataclass __init__ (one object.__setattr__ per field, about
+        # 5 us a step): the same instance, its __dict__ set in one call (CommanderOutput has no __post_init__).
+        out = _new_object(CommanderOutput)
+        _object_setattr(out, "__dict__", {
+            "u": u, "hold": hold, "reset_controller": reset, "phase": self.phase,
+            "flight_mode": self.phase.flight_mode, "landed_state": self.landed_state(), "armed": self.armed,
+            "system_status": self.system_status(), "failure": self._status,
+            "profile_up_m": self._pos if flying else math.nan, "profile_vz_m_s": self._vel if flying else math.nan,
+            "target_up_m": self._target if (flying and self._target is not None) else math.nan, "events": events})
+        return out
 
     # ---- internals ------------------------------------------------------------------------------
     def _time(self, now_s: float) -> None:
@@ -598,7 +591,7 @@ class Commander:
         xa = np.asarray(x, dtype=float)
         if xa.shape != (N_DESIGN_STATES,):
             raise ValueError(f"x must have shape ({N_DESIGN_STATES},), got {xa.shape}")
-        return xa if np.all(np.isfinite(xa)) else None
+        return xa if all_finite(xa) else None
 
     def _accept_x(self, now_s: float, x: np.ndarray) -> None:
         self._x = x.copy()
@@ -628,11 +621,14 @@ class Commander:
             return "vehicle not level"
         return ""
 
+    def _event(self, now_s: float, text: str, severity: Severity = Severity.INFO) -> None:
+        self._events.append(FlightEvent(float(now_s), "commander", severity, text))
+
     def _enter(self, phase: Phase, now_s: float, event: str) -> None:
         self.phase = phase
         self._phase_since = now_s
         self._land_since = None
-        self._events.append(event)
+        self._event(now_s, event)
 
     def _disarm(self, now_s: float, event: str) -> None:
         self._enter(Phase.DISARMED, now_s, event)
@@ -643,7 +639,7 @@ class Commander:
         """ARMED_IDLE from wherever the rotors are: ramp down to idle, auto-disarm after LND_DISARM_S."""
         x = self._x
         if x is not None:
-            self._n_ref = np.maximum(x[12:18], 0.0).copy()
+            self._n_ref = np.maximum(x[X_ROTOR], 0.0).copy()
         self._n_goal = self.config.idle_speed_fraction * self._n_h
         self._enter(Phase.ARMED_IDLE, now_s, event)
         d = self.config.land_disarm_s
@@ -678,7 +674,7 @@ class Commander:
         c = self.config
         step = c.spool_rate_rad_s2 * dt
         self._n_ref = np.clip(self._n_goal, self._n_ref - step, self._n_ref + step)
-        n = self._x[12:18] if self._x is not None else self._n_ref
+        n = self._x[X_ROTOR] if self._x is not None else self._n_ref
         if self.phase is Phase.SPOOLUP:
             at_speed = bool(np.all(n >= c.handover_speed_fraction * self._n_h))
             if valid and (at_speed or float(self._x[X_VZ]) > c.liftoff_speed_m_s):
@@ -713,42 +709,10 @@ class Commander:
                 if self._land_since is None:
                     self._land_since = now_s
                 held_s = now_s - self._land_since
-                thrust_share = float(np.sum(x[12:18] ** 2)) / (N_ROTORS * self._n_h**2)
+                thrust_share = float(np.sum(x[X_ROTOR] ** 2)) / (N_ROTORS * self._n_h**2)
                 pushing = thrust_share < c.land_detect_thrust_fraction
                 if (low and held_s >= c.land_detect_s) or (pushing and held_s >= c.land_detect_anywhere_s):
                     self.counters.touchdowns += 1
                     self._to_ground_idle(now_s, "touchdown: motors to idle")
             else:
                 self._land_since = None
-
-
-@dataclass(frozen=True)
-class FlightStep:
-    """What one autopilot step sends: ``u`` (6,) rad/s^2, with the commander's and (if it ran) the
-    controller's outputs."""
-
-    u: np.ndarray
-    commander: CommanderOutput
-    control: ControlOutput | None = field(default=None)
-
-
-def flight_step(
-    commander: Commander,
-    controller: HoverController,
-    now_s: float,
-    x: np.ndarray | None,
-    status: FailureStatus = HEALTHY,
-    u_prev: np.ndarray | None = None,
-) -> FlightStep:
-    """Commander then (when it says so) the hover controller: the autopilot's whole control step.
-
-    ``x`` (18,) measured state or None; ``u_prev`` (6,) the command sent on the previous step.
-    """
-    out = commander.update(now_s, x, status, u_prev)
-    if out.u is not None:
-        return FlightStep(out.u, out, None)
-    if out.reset_controller:
-        controller.reset()
-    controller.set_hold(*out.hold)
-    ctrl = controller.update(np.asarray(x, dtype=float), status)
-    return FlightStep(ctrl.u, out, ctrl)

@@ -1,7 +1,10 @@
-"""Controller configuration from named parameters (the MAVLink parameter names) and presets.
+"""The hover controller's configuration from parameter values (the MAVLink names), and presets.
 
-Presets live in autopilot/presets/NAME.toml as a [params] table of parameter name -> value:
-``paper`` is Table 4 exactly, ``calibrated`` is our calibration (see the file's header).
+Each parameter is declared once, on the configuration that uses it (``MpcConfig``, ``MpcWeights``,
+``ControllerConfig``, ``ReferenceConfig``); this module only composes them. Presets live in
+autopilot/presets/NAME.toml as a [params] table of parameter name -> value, holding only what differs from
+the declared defaults: ``paper`` is Table 4 as published (the defaults, so it sets nothing),
+``calibrated`` is our calibration (see the file's header).
 """
 
 from __future__ import annotations
@@ -11,34 +14,17 @@ from collections.abc import Mapping
 from importlib import resources
 
 from autopilot.controller import ControllerConfig
-from autopilot.mpc import MpcConfig
+from autopilot.mpc import MpcConfig, MpcWeights
+from autopilot.params import ParamDef, config_from_values, config_values, tunable_defs, tunable_names
 from autopilot.reference import ReferenceConfig
 
-#: Parameter names -> index in the Table 3 Q diagonal they set.
-Q_PARAMS = {
-    "MPC_Q_VX": (0,),
-    "MPC_Q_VY": (1,),
-    "MPC_Q_VZ": (2,),
-    "MPC_Q_PITCHRT": (3,),
-    "MPC_Q_ROLLRT": (4,),
-    "MPC_Q_YAWRT": (5,),
-    "MPC_Q_ATT": (6, 7, 8),
-    "MPC_Q_POS": (9, 10, 11),
-    "MPC_Q_ROTOR": (12, 13, 14, 15, 16, 17),
-}
-RC_PARAMS = {
-    "RC_A16": "a16",
-    "RC_A22": "a22",
-    "RC_A24": "a24",
-    "RC_A31": "a31",
-    "RC_A33": "a33",
-    "RC_A45": "a45",
-    "RC_TAU": "tau_s",
-    "RC_DX_MAX": "dx_speed_max_m_s",
-    "RC_ANG_MAX": "dx_angle_max_rad",
-    "RC_RATE_MAX": "rate_ref_max_rad_s",
-}
-SOLVERS = {0: "piqp", 1: "active_set"}
+#: The MPC group's parameters (MPC_*), in wire order: horizons, mode and solver; Table 4's weights; the
+#: rebuild tolerance.
+MPC_PARAM_DEFS: tuple[ParamDef, ...] = (*tunable_defs(MpcConfig, "MPC"), *tunable_defs(MpcWeights, "MPC"),
+                                        *tunable_defs(ControllerConfig, "MPC"))
+#: Every parameter a preset may set.
+PRESET_PARAMS = frozenset((*tunable_names(MpcConfig), *tunable_names(MpcWeights), *tunable_names(ControllerConfig),
+                           *tunable_names(ReferenceConfig)))
 
 
 class PresetError(ValueError):
@@ -50,41 +36,32 @@ def preset_names() -> list[str]:
 
 
 def load_preset(name: str) -> dict[str, float]:
-    """Parameter values of a packaged preset."""
+    """Parameter values of a packaged preset (only what it changes from the declared defaults)."""
     names = preset_names()
     if name not in names:
         raise PresetError(f"unknown preset {name!r}; valid: {', '.join(names)}")
     data = tomllib.loads(resources.files("autopilot.presets").joinpath(f"{name}.toml").read_text())
     params = data.get("params", {})
-    known = set(Q_PARAMS) | set(RC_PARAMS) | {"MPC_N", "MPC_NC", "MPC_R", "MPC_MODE", "MPC_SOLVER", "MPC_RHO_TOL"}
-    unknown = set(params) - known
+    unknown = set(params) - PRESET_PARAMS
     if unknown:
         raise PresetError(f"preset {name}: unknown parameters {sorted(unknown)}")
     return {k: float(v) for k, v in params.items()}
 
 
-def controller_config(values: Mapping[str, float], *, dt_s: float = 1e-3) -> ControllerConfig:
-    """ControllerConfig from parameter values; missing names keep the dataclass defaults (Table 4).
+def controller_config(values: Mapping[str, float]) -> ControllerConfig:
+    """ControllerConfig from parameter values; missing names keep the declared defaults (Table 4).
 
     MPC_MODE: 0 adaptive LPV-MPC, 1 conventional (model fixed at rho = 1).
     MPC_SOLVER: 0 PIQP for every QP, 1 KKT-checked active-set fast path with PIQP fallback.
     """
-    base = MpcConfig()
-    q = list(base.q_diag)
-    for name, idx in Q_PARAMS.items():
-        if name in values:
-            for i in idx:
-                q[i] = float(values[name])
-    r = (float(values["MPC_R"]),) * 6 if "MPC_R" in values else base.r_diag
-    mpc = MpcConfig(
-        q_diag=tuple(q),
-        r_diag=r,
-        horizon=int(values.get("MPC_N", base.horizon)),
-        control_horizon=int(values.get("MPC_NC", base.control_horizon)),
-        dt_s=dt_s,
-        adaptive=int(values.get("MPC_MODE", 0)) == 0,
-        solver=SOLVERS[int(values.get("MPC_SOLVER", 1))],
-    )
-    rc_kwargs = {field: float(values[name]) for name, field in RC_PARAMS.items() if name in values}
-    tol = float(values.get("MPC_RHO_TOL", ControllerConfig.rho_rebuild_tol))
-    return ControllerConfig(mpc=mpc, reference=ReferenceConfig(**rc_kwargs), rho_rebuild_tol=tol)
+    w = config_from_values(MpcWeights, values)
+    mpc = config_from_values(MpcConfig, values, q_diag=w.q_diag, r_diag=w.r_diag)
+    return config_from_values(ControllerConfig, values, mpc=mpc,
+                              reference=config_from_values(ReferenceConfig, values))
+
+
+def controller_values(config: ControllerConfig) -> dict[str, float]:
+    """The parameter values a ControllerConfig carries (the inverse of ``controller_config``)."""
+    w = MpcWeights.from_diagonals(config.mpc.q_diag, config.mpc.r_diag)
+    return {**config_values(config.mpc), **config_values(w), **config_values(config),
+            **config_values(config.reference)}

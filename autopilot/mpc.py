@@ -51,36 +51,101 @@ from autopilot.mpc_kernels import (
     QP_ACTIVE_SET_OK,
     QP_INFEASIBLE,
     QP_NON_FINITE,
-    REFERENCE,
     W_C,
     W_XL,
     W_XU,
     MpcKernels,
 )
+from autopilot.params import check_tunables, tunable
 from evtol.frames import N_DESIGN_STATES, N_INPUTS
+from evtol.messages import STEP_S
 
 #: Cholesky factors kept per condensed H (one per distinct set of free variables; ~115 kB each).
 CHOL_CACHE_SIZE = 32
 #: Upper bound on the factor pool (slots are n x n float64; long horizons get fewer).
 CHOL_POOL_MAX_BYTES = 64 * 2**20
 
+_Q_MAX = 1e12
+
+
+@dataclass(frozen=True)
+class MpcWeights:
+    """Table 4's weights as MAVLink parameters (MPC_Q_*, MPC_R), declared here once: Q on the Table 3 states
+    (one value per group of states), R = MPC_R I6 on the inputs. ``q_diag`` (18,) / ``r_diag`` (6,) are the
+    diagonals ``MpcConfig`` takes."""
+
+    q_vx: float = tunable(1.0, "MPC_Q_VX", "1/(m/s)^2", 0.0, _Q_MAX,
+                          "Q[1,1]: weight on x1 lateral speed Vx (Table 4: 1)")
+    q_vy: float = tunable(1.0, "MPC_Q_VY", "1/(m/s)^2", 0.0, _Q_MAX,
+                          "Q[2,2]: weight on x2 longitudinal speed Vy (Table 4: 1)")
+    q_vz: float = tunable(1000.0**2, "MPC_Q_VZ", "1/(m/s)^2", 0.0, _Q_MAX,
+                          "Q[3,3]: weight on x3 vertical speed Vz (Table 4: 1000^2)")
+    q_pitch_rate: float = tunable(20000.0**2, "MPC_Q_PITCHRT", "1/(rad/s)^2", 0.0, _Q_MAX,
+                                  "Q[4,4]: weight on x4 pitch rate (Table 4: 20000^2)")
+    q_roll_rate: float = tunable(20000.0**2, "MPC_Q_ROLLRT", "1/(rad/s)^2", 0.0, _Q_MAX,
+                                 "Q[5,5]: weight on x5 roll rate (Table 4: 20000^2)")
+    q_yaw_rate: float = tunable(1000.0**2, "MPC_Q_YAWRT", "1/(rad/s)^2", 0.0, _Q_MAX,
+                                "Q[6,6]: weight on x6 minus yaw rate (Table 4: 1000^2)")
+    q_att: float = tunable(0.0, "MPC_Q_ATT", "1/rad^2", 0.0, _Q_MAX,
+                           "Q[7..9]: weight on x7..x9 Euler angles (Table 4: 0)")
+    q_pos: float = tunable(0.0, "MPC_Q_POS", "1/m^2", 0.0, _Q_MAX,
+                           "Q[10..12]: weight on x10..x12 positions (Table 4: 0)")
+    q_rotor: float = tunable(0.0, "MPC_Q_ROTOR", "1/(rad/s)^2", 0.0, _Q_MAX,
+                             "Q[13..18]: weight on x13..x18 rotor speeds (Table 4: 0)")
+    r: float = tunable(0.01, "MPC_R", "1/(rad/s^2)^2", 1e-6, 1e6,
+                       "R = MPC_R * I6 on the propeller accelerations u1..u6, must be > 0 (Table 4: 0.1^2)")
+
+    def __post_init__(self) -> None:
+        check_tunables(self)
+
+    @property
+    def q_diag(self) -> tuple[float, ...]:
+        """Q's diagonal (18,) in Table 3 order."""
+        return (self.q_vx, self.q_vy, self.q_vz, self.q_pitch_rate, self.q_roll_rate, self.q_yaw_rate,
+                *(self.q_att,) * 3, *(self.q_pos,) * 3, *(self.q_rotor,) * N_INPUTS)
+
+    @property
+    def r_diag(self) -> tuple[float, ...]:
+        """R's diagonal (6,)."""
+        return (self.r,) * N_INPUTS
+
+    @classmethod
+    def from_diagonals(cls, q_diag, r_diag) -> MpcWeights:
+        """The parameter view of general diagonals (the first entry of each group, the first of R)."""
+        q = [float(v) for v in q_diag]
+        return cls(q[0], q[1], q[2], q[3], q[4], q[5], q[6], q[9], q[12], float(r_diag[0]))
+
+
+TABLE4 = MpcWeights()
+
+
 @dataclass(frozen=True)
 class MpcConfig:
-    """MPC tunables (Table 4 defaults). q_diag (18,) on Table 3 states, r_diag (6,) on inputs."""
+    """MPC settings: horizons, mode and solver are MAVLink parameters (declared here); q_diag (18,) on the
+    Table 3 states and r_diag (6,) on the inputs are general diagonals (their parameters are ``MpcWeights``;
+    the defaults are Table 4's). The horizon accepts research values up to 2000 here; the parameter protocol
+    limits MPC_N to what runs in real time."""
 
-    q_diag: tuple[float, ...] = (1.0, 1.0, 1000.0**2, 20000.0**2, 20000.0**2, 1000.0**2) + (0.0,) * 12
-    r_diag: tuple[float, ...] = (0.1**2,) * 6
-    horizon: int = 20
-    control_horizon: int = 4
-    dt_s: float = 1e-3
-    adaptive: bool = True
-    eps_abs: float = 1e-7
-    eps_rel: float = 1e-7
-    max_iter: int = 60
+    horizon: int = tunable(20, "MPC_N", "steps", 1, 100,
+                           "Prediction horizon N of the condensed QP, steps of 1 ms (Table 4: 20)", kind="int")
+    control_horizon: int = tunable(4, "MPC_NC", "steps", 1, 100,
+                                   "Control horizon: moves applied before re-solving, must be <= MPC_N (Table 4: 4)",
+                                   kind="int")
+    adaptive: bool = tunable(True, "MPC_MODE", "enum", 0, 1,
+                             "0 adaptive LPV-MPC (model scheduled by rho, eq. 2-4), 1 conventional MPC with the model "
+                             "fixed at rho = 1 (u0 still scheduled, Fig. 9)", choices=(True, False))
     #: "piqp": every QP goes to PIQP. "active_set": a primal-dual active-set iteration warm-started
     #: from the previous plan's active bounds, accepted only when its KKT conditions hold exactly
     #: (then it is the QP's unique optimum, H being positive definite); otherwise PIQP solves it.
-    solver: str = "active_set"
+    solver: str = tunable("active_set", "MPC_SOLVER", "enum", 0, 1,
+                          "QP solver: 0 PIQP for every solve, 1 KKT-checked active-set fast path with PIQP fallback",
+                          choices=("piqp", "active_set"))
+    q_diag: tuple[float, ...] = TABLE4.q_diag
+    r_diag: tuple[float, ...] = TABLE4.r_diag
+    dt_s: float = STEP_S
+    eps_abs: float = 1e-7
+    eps_rel: float = 1e-7
+    max_iter: int = 60
     active_set_max_iter: int = 6
 
     def __post_init__(self) -> None:
@@ -102,6 +167,8 @@ class MpcConfig:
             raise ValueError(f"MpcConfig.dt_s must be > 0, got {self.dt_s!r}")
         if self.solver not in ("piqp", "active_set"):
             raise ValueError(f"MpcConfig.solver must be 'piqp' or 'active_set', got {self.solver!r}")
+        if not isinstance(self.adaptive, bool):
+            raise ValueError(f"MpcConfig.adaptive must be a bool, got {self.adaptive!r}")
 
 
 @dataclass
@@ -160,9 +227,7 @@ class CondensedMpc:
     ``solve_piqp`` for a QP given as (H, c, xl, xu) (benchmarks).
     """
 
-    def __init__(self, config: MpcConfig, kernels: MpcKernels = COMPILED, *, compiled: bool | None = None) -> None:
-        if compiled is not None:  # TEMPORARY shim for autopilot/controller.py (lead removes)
-            kernels = COMPILED if compiled else REFERENCE
+    def __init__(self, config: MpcConfig, kernels: MpcKernels = COMPILED) -> None:
         self.config = config
         self.kernels = kernels
         self._condense = kernels.condense
@@ -205,11 +270,6 @@ class CondensedMpc:
         self._pool_state = ints[I_POOL:I_POOL + 2]
         self._maps: np.ndarray | None = None  # [F'; Gsum'] (n + ns, N m), from set_model
         self._work = np.empty((3, n))  # [c; xl; xu] of the last QP (PIQP's data)
-
-    # TEMPORARY shim for tests/test_controller.py, which reads HoverController.mpc.compiled (lead removes)
-    @property
-    def compiled(self) -> bool:
-        return self.kernels is COMPILED
 
     @property
     def n_variables(self) -> int:
@@ -302,8 +362,6 @@ class CondensedMpc:
         if code == QP_INFEASIBLE:
             return self._fail("infeasible bounds")
         return self.solve_piqp(work[W_C].copy(), work[W_XL].copy(), work[W_XU].copy())
-
-    _solve_compiled = solve_unchecked  # TEMPORARY shim for autopilot/controller.py (lead removes)
 
     def active_set(self, c: np.ndarray, xl: np.ndarray, xu: np.ndarray) -> np.ndarray | None:
         """The active-set iteration alone on min 1/2 U'HU + c'U, xl <= U <= xu with c, xl, xu (N m,) given

@@ -8,9 +8,13 @@ What this module is
   non-integral values for int parameters, unknown names and anything a cross-parameter check rejects;
   a refusal keeps the old value and says why (``SetResult.reason``). Subscribers are called with
   ``(name, new_value)`` after every accepted set.
-- ``DEFAULT_PARAMS``: the paper's Table 4 defaults (MPC weights and horizons, the reference
-  compensation of eq. (15)), the failure-injection gate, telemetry rates, home position and the
-  takeoff/landing tunables. ``DEFAULT_CHECKS``: cross-parameter rules (MPC_NC <= MPC_N).
+- ``tunable(...)``: a dataclass field that is also a parameter. Each tunable is declared once, on the
+  configuration that uses it (``DetectorConfig``, ``ReferenceConfig``, ``CommanderConfig``, the MPC's);
+  ``tunable_defs(Config, group)`` makes its ParamDefs, ``config_from_values(Config, values)`` the config,
+  ``config_values(config)`` reads back the values a config carries, ``check_tunables`` validates ranges.
+  ``autopilot.tunables`` collects every group in wire order and builds the store (``default_store``).
+- ``ENDPOINT_PARAMS``: the ground-station endpoint's own parameters (failure-injection gate, home
+  position, telemetry rates). ``DEFAULT_CHECKS``: the store's default cross-parameter rule (MPC_NC <= MPC_N).
 
 Values are held as the float32 the MAVLink wire carries (PARAM_VALUE.param_value is a float32), so a
 value read over MAVLink and written back is exactly a no-op and the controller uses exactly what a
@@ -18,10 +22,10 @@ ground station shows. Int parameters are limited to |value| <= 2**24 so that eve
 exact float32. Ranges are checked in float64 first, then again on the float32-rounded value against
 float32-rounded bounds (rounding is monotonic, so a value equal to a bound stays accepted).
 
-Adding parameters (for example the fault detector's FD_*): append ``ParamDef`` entries to
-``DEFAULT_PARAMS`` (or pass ``DEFAULT_PARAMS + MORE`` to ``ParamStore``); names must be unique, the
-wire index is the position in the tuple, and ``python -m autopilot.params --markdown`` regenerates
-docs/parameters.md.
+Adding a parameter: declare the field with ``tunable(...)`` on the configuration that uses it (and, for a
+new configuration, add its group to ``autopilot.tunables.all_param_defs``); names must be unique, the wire
+index is the position in that order, and ``python -m autopilot.params --markdown`` regenerates
+docs/parameters.md (a test checks that it is current).
 
 Indices of the paper's Table 3 state vector (x1..x18) are used in the descriptions: x1 lateral
 speed Vx, x2 longitudinal speed Vy, x3 vertical speed Vz, x4 pitch rate, x5 roll rate, x6 minus yaw
@@ -32,23 +36,30 @@ rate, x7..x9 Euler angles, x10..x12 positions, x13..x18 rotor speeds; u1..u6 pro
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import re
 import struct
 import sys
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 __all__ = [
     "ParamDef",
     "SetResult",
     "ParamStore",
     "CrossCheck",
-    "DEFAULT_PARAMS",
+    "ENDPOINT_PARAMS",
     "DEFAULT_CHECKS",
     "check_control_horizon",
     "to_float32",
-    "default_store",
+    "tunable",
+    "tunable_defs",
+    "tunable_names",
+    "config_from_values",
+    "config_values",
+    "check_tunables",
     "markdown_table",
 ]
 
@@ -296,6 +307,106 @@ class ParamStore:
         return float(int(value)) if d.is_int else to_float32(float(value))
 
 
+# ---------------------------------------------------------------------------- declared beside their configs
+def tunable(default: Any, name: str, unit: str, lo: float, hi: float, description: str, *, kind: str = "float",
+            choices: Sequence[Any] | None = None, scale: float = 1.0) -> Any:
+    """A dataclass field that is also a MAVLink parameter: declare each tunable once, on the config that uses it.
+
+    ``default`` is the field's default (in the field's own type and unit). The parameter ``name`` carries
+    ``default * scale`` in ``unit`` within [lo, hi] (inclusive). ``kind`` "int" makes an integer parameter;
+    ``choices`` makes an enum parameter whose value is the index into ``choices`` of the field's value
+    (e.g. MPC_SOLVER: 0 "piqp", 1 "active_set"). ``scale`` converts the field to the parameter's unit
+    (e.g. FD_DEBOUNCE_MS for a field in ms is 1; a field in s shown in ms would be 1e3).
+    ``tunable_defs(Config, group)`` gives the ParamDefs, ``config_from_values(Config, values)`` the config,
+    ``check_tunables(config)`` validates a config's tunable fields against the declared ranges.
+    """
+    if choices is not None:
+        choices = tuple(choices)
+        if default not in choices:
+            raise ValueError(f"{name}: default {default!r} is not one of {choices}")
+        kind, lo, hi = "int", 0, len(choices) - 1
+    meta = {"param": {"name": name, "unit": unit, "min": lo, "max": hi, "description": description, "kind": kind,
+                      "choices": choices, "scale": scale}}
+    return field(default=default, metadata=meta)
+
+
+def _tunable_fields(cls: type) -> list[dataclasses.Field]:
+    return [f for f in dataclasses.fields(cls) if "param" in f.metadata]
+
+
+def _to_param(meta: dict, value: Any) -> float:
+    if meta["choices"] is not None:
+        return float(meta["choices"].index(value))
+    return float(value) * meta["scale"]
+
+
+def _from_param(meta: dict, field_type: Any, value: float) -> Any:
+    if meta["choices"] is not None:
+        return meta["choices"][int(value)]
+    v = value / meta["scale"] if meta["scale"] != 1.0 else value
+    if meta["kind"] == "int":
+        return int(v)
+    return float(v)
+
+
+def tunable_defs(cls: type, group: str) -> tuple[ParamDef, ...]:
+    """The ParamDefs of a config dataclass's ``tunable`` fields, in field order, defaults from the fields."""
+    out = []
+    for f in _tunable_fields(cls):
+        m = f.metadata["param"]
+        default = _to_param(m, f.default)
+        if m["kind"] == "int":
+            default = int(default)
+        out.append(ParamDef(m["name"], m["kind"], default, m["min"], m["max"], m["unit"], m["description"], group))
+    return tuple(out)
+
+
+def tunable_names(cls: type) -> tuple[str, ...]:
+    """Parameter names of a config dataclass's tunable fields."""
+    return tuple(f.metadata["param"]["name"] for f in _tunable_fields(cls))
+
+
+def config_from_values(cls: type, values: Mapping[str, float], **fixed: Any) -> Any:
+    """``cls(**fields)`` with every tunable field whose parameter is in ``values`` taken from it (others keep
+    their defaults) and ``fixed`` fields given directly. The config's own validation runs as usual."""
+    kw: dict[str, Any] = {}
+    for f in _tunable_fields(cls):
+        m = f.metadata["param"]
+        if m["name"] in values:
+            kw[f.name] = _from_param(m, f.type, float(values[m["name"]]))
+    kw.update(fixed)
+    return cls(**kw)
+
+
+def config_values(config: Any) -> dict[str, float]:
+    """Parameter name -> value of a config's tunable fields (what the config actually uses, in parameter units)."""
+    return {f.metadata["param"]["name"]: _to_param(f.metadata["param"], getattr(config, f.name))
+            for f in _tunable_fields(type(config))}
+
+
+def check_tunables(config: Any, error: type[Exception] = ValueError) -> None:
+    """Raise ``error`` naming the parameter when a tunable field is not finite, not integral (int) or out of range."""
+    for f in _tunable_fields(type(config)):
+        m = f.metadata["param"]
+        v = getattr(config, f.name)
+        what = f"{m['name']} ({type(config).__name__}.{f.name})"
+        if m["choices"] is not None:
+            if v not in m["choices"]:
+                raise error(f"{what} must be one of {m['choices']}, got {v!r}")
+            continue
+        if m["kind"] == "int" and m["unit"] == "bool":
+            if not isinstance(v, (bool, int)) or int(v) not in (0, 1):
+                raise error(f"{what} must be 0 or 1, got {v!r}")
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise error(f"{what} must be a finite number, got {v!r}")
+        if m["kind"] == "int" and v != int(v):
+            raise error(f"{what} must be an integer, got {v!r}")
+        pv = v * m["scale"]
+        if not m["min"] <= pv <= m["max"]:
+            raise error(f"{what} = {v!r} outside [{m['min']}, {m['max']}] {m['unit']}: {m['description']}")
+
+
 # ---------------------------------------------------------------------------- definitions
 def _f(name: str, default: float, lo: float, hi: float, unit: str, description: str, group: str) -> ParamDef:
     return ParamDef(name, "float", default, lo, hi, unit, description, group)
@@ -308,60 +419,15 @@ def _i(name: str, default: int, lo: int, hi: int, unit: str, description: str, g
 _Q_MAX = 1e12
 _RATE_MAX_HZ = 1000.0  # the autopilot loop runs at 1 kHz; a faster stream is not possible
 
-DEFAULT_PARAMS: tuple[ParamDef, ...] = (
-    # --- MPC: Table 4 (horizons, weights), eqs. (5)-(9)
-    _i("MPC_N", 20, 1, 100, "steps", "Prediction horizon N of the condensed QP, steps of 1 ms (Table 4: 20)", "MPC"),
-    _i("MPC_NC", 4, 1, 100, "steps",
-       "Control horizon: moves applied before re-solving, must be <= MPC_N (Table 4: 4)", "MPC"),
-    _i("MPC_MODE", 0, 0, 1, "enum",
-       "0 adaptive LPV-MPC (model scheduled by rho, eq. 2-4), 1 conventional MPC with the model fixed at rho = 1 "
-       "(u0 still scheduled, Fig. 9)", "MPC"),
-    _f("MPC_Q_VX", 1.0, 0.0, _Q_MAX, "1/(m/s)^2", "Q[1,1]: weight on x1 lateral speed Vx (Table 4: 1)", "MPC"),
-    _f("MPC_Q_VY", 1.0, 0.0, _Q_MAX, "1/(m/s)^2", "Q[2,2]: weight on x2 longitudinal speed Vy (Table 4: 1)", "MPC"),
-    _f("MPC_Q_VZ", 1e6, 0.0, _Q_MAX, "1/(m/s)^2", "Q[3,3]: weight on x3 vertical speed Vz (Table 4: 1000^2)", "MPC"),
-    _f("MPC_Q_PITCHRT", 4e8, 0.0, _Q_MAX, "1/(rad/s)^2", "Q[4,4]: weight on x4 pitch rate (Table 4: 20000^2)", "MPC"),
-    _f("MPC_Q_ROLLRT", 4e8, 0.0, _Q_MAX, "1/(rad/s)^2", "Q[5,5]: weight on x5 roll rate (Table 4: 20000^2)", "MPC"),
-    _f("MPC_Q_YAWRT", 1e6, 0.0, _Q_MAX, "1/(rad/s)^2",
-       "Q[6,6]: weight on x6 minus yaw rate (Table 4: 1000^2)", "MPC"),
-    _f("MPC_Q_ATT", 0.0, 0.0, _Q_MAX, "1/rad^2", "Q[7..9]: weight on x7..x9 Euler angles (Table 4: 0)", "MPC"),
-    _f("MPC_Q_POS", 0.0, 0.0, _Q_MAX, "1/m^2", "Q[10..12]: weight on x10..x12 positions (Table 4: 0)", "MPC"),
-    _f("MPC_Q_ROTOR", 0.0, 0.0, _Q_MAX, "1/(rad/s)^2",
-       "Q[13..18]: weight on x13..x18 rotor speeds (Table 4: 0)", "MPC"),
-    _f("MPC_R", 0.01, 1e-6, 1e6, "1/(rad/s^2)^2",
-       "R = MPC_R * I6 on the propeller accelerations u1..u6, must be > 0 (Table 4: 0.1^2)", "MPC"),
-    _i("MPC_SOLVER", 1, 0, 1, "enum",
-       "QP solver: 0 PIQP for every solve, 1 KKT-checked active-set fast path with PIQP fallback", "MPC"),
-    _f("MPC_RHO_TOL", 1e-3, 0.0, 3.0, "",
-       "Re-condense the QP only when the model's rho moved more than this since the last build (0 = every solve)",
-       "MPC"),
-    # --- Reference compensation, eq. (15) and Table 4
-    _f("RC_A16", -0.3, -100.0, 100.0, "1/s", "Eq. (15) a16: dx3_ref (vertical speed) from dx12 (vertical position)",
-       "RC"),
-    _f("RC_A22", 0.1, -100.0, 100.0, "rad/m", "Eq. (15) a22: dx4_ref (pitch rate) from dx2 (longitudinal speed)",
-       "RC"),
-    _f("RC_A24", -1.5, -100.0, 100.0, "1/s", "Eq. (15) a24: dx4_ref (pitch rate) from dx8 (pitch angle)", "RC"),
-    _f("RC_A31", -0.1, -100.0, 100.0, "rad/m", "Eq. (15) a31: dx5_ref (roll rate) from dx1 (lateral speed)", "RC"),
-    _f("RC_A33", -1.5, -100.0, 100.0, "1/s", "Eq. (15) a33: dx5_ref (roll rate) from dx7 (roll angle)", "RC"),
-    _f("RC_A45", -1.0, -100.0, 100.0, "1/s", "Eq. (15) a45: dx6_ref (minus yaw rate) from dx9 (minus yaw angle)",
-       "RC"),
-    _f("RC_TAU", 0.2, 0.001, 10.0, "s", "Time constant of the reference filter H(s) = 1/(tau s + 1) (Table 4: 0.2)",
-       "RC"),
-    _f("RC_DX_MAX", 5.0, 0.0, 100.0, "m/s", "Saturation of dx1, dx2 entering eq. (15) (Table 4: [-5, 5])", "RC"),
-    _f("RC_ANG_MAX", 0.5, 0.0, 1.5, "rad", "Saturation of dx7, dx8 entering eq. (15) (Table 4: [-0.5, 0.5])", "RC"),
-    _f("RC_RATE_MAX", 0.03, 0.0, 1.0, "rad/s",
-       "Saturation of the x4..x6 references from eq. (15) (Table 4: [-0.03, 0.03])", "RC"),
+#: The ground-station endpoint's parameters (read by the endpoint and the vehicle view at every use): the
+#: failure-injection gate, the home position, the telemetry rates. Every other parameter is declared beside
+#: its configuration (``tunable``) and collected by ``autopilot.tunables``.
+ENDPOINT_PARAMS: tuple[ParamDef, ...] = (
     # --- System
     _i("SYS_FAILURE_EN", 0, 0, 1, "bool",
        "Failure-injection gate as in PX4: MAV_CMD_INJECT_FAILURE is DENIED while 0", "SYS"),
     _f("SYS_FAIL_PWR", 0.33, 0.0, 1.0, "",
        "Remaining power fraction for an INJECT_FAILURE of type WRONG that carries no param4 (e.g. MAVSDK)", "SYS"),
-    # --- Takeoff / landing
-    _f("MIS_TAKEOFF_ALT", 10.0, 0.5, 300.0, "m",
-       "Takeoff altitude above home when MAV_CMD_NAV_TAKEOFF gives none (PX4 name; MAVSDK reads it)", "TKO"),
-    _f("TKO_SPEED_M_S", 1.0, 0.1, 5.0, "m/s", "Climb speed during takeoff", "TKO"),
-    _f("LND_SPEED_M_S", 0.5, 0.1, 3.0, "m/s", "Descent speed during landing", "TKO"),
-    _f("LND_DISARM_S", 2.0, 0.0, 60.0, "s", "Disarm this long after touchdown is detected (0 disables auto-disarm)",
-       "TKO"),
     # --- Home position (PX4 SITL's default home)
     _f("HOME_LAT_DEG", 47.397742, -90.0, 90.0, "deg", "Home latitude (WGS84) for GLOBAL_POSITION_INT/HOME_POSITION",
        "HOME"),
@@ -379,22 +445,24 @@ DEFAULT_PARAMS: tuple[ParamDef, ...] = (
 )
 
 
-def default_store(extra: Iterable[ParamDef] = (), checks: Sequence[CrossCheck] = DEFAULT_CHECKS) -> ParamStore:
-    """A ``ParamStore`` with ``DEFAULT_PARAMS`` followed by ``extra`` (e.g. the detector's FD_*)."""
-    return ParamStore(DEFAULT_PARAMS + tuple(extra), checks)
-
-
 # ---------------------------------------------------------------------------- docs
 def _fmt(d: ParamDef, v: float) -> str:
     return str(int(v)) if d.is_int else f"{v:g}"
 
 
-def markdown_table(defs: Sequence[ParamDef] = DEFAULT_PARAMS) -> str:
-    """The parameter reference as Markdown: one table per group, in definition order."""
+def markdown_table(defs: Sequence[ParamDef] | None = None, checks: Sequence[CrossCheck] | None = None) -> str:
+    """The parameter reference as Markdown: one table per group, in definition order (default: every
+    parameter of the flight software, ``autopilot.tunables.all_param_defs``)."""
+    if defs is None or checks is None:
+        from autopilot import tunables
+
+        defs = tunables.all_param_defs() if defs is None else defs
+        checks = tunables.all_checks() if checks is None else checks
     lines = [
         "# Autopilot parameters",
         "",
-        "Generated by `python -m autopilot.params --markdown` from `autopilot/params.py`; do not edit by hand.",
+        "Generated by `python -m autopilot.params --markdown` from the declarations (`autopilot/tunables.py` "
+        "lists where each group is declared); do not edit by hand.",
         "",
         "Every parameter is sent over MAVLink as MAV_PARAM_TYPE_REAL32 (int parameters carry an exact float",
         "value and must be set to an integral value); values are held as that float32. Ranges are inclusive.",
@@ -417,7 +485,8 @@ def markdown_table(defs: Sequence[ParamDef] = DEFAULT_PARAMS) -> str:
                 f"{d.unit} | {desc} |"
             )
         lines.append("")
-    lines += ["Cross-parameter checks: " + "; ".join((c.__doc__ or c.__name__).strip() for c in DEFAULT_CHECKS), ""]
+    lines += ["Cross-parameter checks: " + "; ".join((c.__doc__ or c.__name__).strip().splitlines()[0] for c in checks),
+              ""]
     return "\n".join(lines)
 
 
@@ -427,7 +496,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--markdown", action="store_true", help="print the parameter reference as Markdown")
     args = parser.parse_args(argv)
     if not args.markdown:
-        for d in DEFAULT_PARAMS:
+        from autopilot import tunables
+
+        for d in tunables.all_param_defs():
             print(f"{d.name:16s} {_fmt(d, d.default):>12s} {d.unit}")
         return 0
     sys.stdout.write(markdown_table())

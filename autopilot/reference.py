@@ -21,34 +21,41 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from autopilot.params import check_tunables, tunable
 from evtol.frames import N_DESIGN_STATES
 
 
 @dataclass(frozen=True)
 class ReferenceConfig:
-    """Gains and limits of eq. (15) (Table 4 defaults). Units: a16 1/s, a22 rad/m, a24, a31 rad/m ..."""
+    """Gains and limits of eq. (15), each a MAVLink parameter (RC_*) declared here once; defaults are Table 4."""
 
-    a16: float = -0.3
-    a22: float = 0.1
-    a24: float = -1.5
-    a31: float = -0.1
-    a33: float = -1.5
-    a45: float = -1.0
-    tau_s: float = 0.2
-    dx_speed_max_m_s: float = 5.0
-    dx_angle_max_rad: float = 0.5
-    rate_ref_max_rad_s: float = 0.03
+    a16: float = tunable(-0.3, "RC_A16", "1/s", -100.0, 100.0,
+                         "Eq. (15) a16: dx3_ref (vertical speed) from dx12 (vertical position)")
+    a22: float = tunable(0.1, "RC_A22", "rad/m", -100.0, 100.0,
+                         "Eq. (15) a22: dx4_ref (pitch rate) from dx2 (longitudinal speed)")
+    a24: float = tunable(-1.5, "RC_A24", "1/s", -100.0, 100.0,
+                         "Eq. (15) a24: dx4_ref (pitch rate) from dx8 (pitch angle)")
+    a31: float = tunable(-0.1, "RC_A31", "rad/m", -100.0, 100.0,
+                         "Eq. (15) a31: dx5_ref (roll rate) from dx1 (lateral speed)")
+    a33: float = tunable(-1.5, "RC_A33", "1/s", -100.0, 100.0,
+                         "Eq. (15) a33: dx5_ref (roll rate) from dx7 (roll angle)")
+    a45: float = tunable(-1.0, "RC_A45", "1/s", -100.0, 100.0,
+                         "Eq. (15) a45: dx6_ref (minus yaw rate) from dx9 (minus yaw angle)")
+    tau_s: float = tunable(0.2, "RC_TAU", "s", 0.001, 10.0,
+                           "Time constant of the reference filter H(s) = 1/(tau s + 1) (Table 4: 0.2)")
+    dx_speed_max_m_s: float = tunable(5.0, "RC_DX_MAX", "m/s", 0.0, 100.0,
+                                      "Saturation of dx1, dx2 entering eq. (15) (Table 4: [-5, 5])")
+    dx_angle_max_rad: float = tunable(0.5, "RC_ANG_MAX", "rad", 0.0, 1.5,
+                                      "Saturation of dx7, dx8 entering eq. (15) (Table 4: [-0.5, 0.5])")
+    rate_ref_max_rad_s: float = tunable(0.03, "RC_RATE_MAX", "rad/s", 0.0, 1.0,
+                                        "Saturation of the x4..x6 references from eq. (15) (Table 4: [-0.03, 0.03])")
+    #: Saturation of the vertical-speed reference (not in Table 4, not a parameter: unlimited).
     vz_ref_max_m_s: float = math.inf
 
     def __post_init__(self) -> None:
-        for name in ("a16", "a22", "a24", "a31", "a33", "a45"):
-            v = getattr(self, name)
-            if not math.isfinite(v):
-                raise ValueError(f"ReferenceConfig.{name} must be finite, got {v!r}")
-        for name in ("tau_s", "dx_speed_max_m_s", "dx_angle_max_rad", "rate_ref_max_rad_s", "vz_ref_max_m_s"):
-            v = getattr(self, name)
-            if math.isnan(v) or v <= 0:
-                raise ValueError(f"ReferenceConfig.{name} must be > 0, got {v!r}")
+        check_tunables(self)
+        if math.isnan(self.vz_ref_max_m_s) or self.vz_ref_max_m_s <= 0:
+            raise ValueError(f"ReferenceConfig.vz_ref_max_m_s must be > 0, got {self.vz_ref_max_m_s!r}")
 
 
 class ReferenceCompensator:
@@ -57,11 +64,13 @@ class ReferenceCompensator:
     def __init__(self, config: ReferenceConfig, dt_s: float) -> None:
         self.config = config
         self.dt_s = dt_s
-        self._alpha = math.exp(-dt_s / config.tau_s)
-        self._filtered = np.zeros(4)
+        #: Discrete pole of the filter, exp(-dt / tau) (exact zero-order hold).
+        self.alpha = math.exp(-dt_s / config.tau_s)
+        #: The filtered references (4,) for x3..x6: the filter's state (the controller's kernel advances it).
+        self.state = np.zeros(4)
 
     def reset(self) -> None:
-        self._filtered[:] = 0.0
+        self.state[:] = 0.0
 
     def raw(self, dx: np.ndarray) -> np.ndarray:
         """Unfiltered, saturated references (4,) for x3..x6."""
@@ -77,7 +86,7 @@ class ReferenceCompensator:
 
     def step(self, dx: np.ndarray) -> np.ndarray:
         """Advance the filter one step with deviation dx (18,); returns dx_ref (18,)."""
-        self._filtered = self._alpha * self._filtered + (1.0 - self._alpha) * self.raw(dx)
+        self.state[:] = self.alpha * self.state + (1.0 - self.alpha) * self.raw(dx)
         out = np.zeros(N_DESIGN_STATES)
-        out[2:6] = self._filtered
+        out[2:6] = self.state
         return out

@@ -1,7 +1,8 @@
 """The autopilot's side of the GCS endpoint: VehicleAPI over the running Autopilot.
 
-Inputs:  the Autopilot's latest state (Table 3 vector x, ESC reports, detector status), its
-         parameter store, and (when present) the commander's phase.
+Inputs:  the flight core's last step (``FlightCore.last``: the measured Table 3 state, the ESC report, the
+         detector's estimate, the commander's and the controller's outputs), the shell's link status,
+         and the parameter store.
 Outputs: VehicleTelemetry snapshots for the endpoint; command outcomes. Failure injection is
          relayed to the plant over the HIL link and answered with the plant's COMMAND_ACK result
          (PendingCommand now, GcsEndpoint.complete later).
@@ -25,12 +26,27 @@ from autopilot.vehicle_api import (
     PendingCommand,
     VehicleTelemetry,
 )
-from evtol.frames import design_to_plant
+from evtol.frames import (
+    QUAT_NB,
+    VEL_B,
+    X_DZ,
+    X_PITCH,
+    X_ROLL,
+    X_ROTOR,
+    X_VZ,
+    X_YAW,
+    X_YAW_RATE,
+    design_to_plant,
+    quat_to_dcm,
+)
+from evtol.messages import N_ROTORS, EscFlags
 from evtol.wire.hil import mavlink
 
 
 class AutopilotVehicle:
-    """VehicleAPI implementation. ``complete`` is GcsEndpoint.complete (set after the endpoint exists)."""
+    """VehicleAPI implementation over the autopilot shell: telemetry rendered from the flight core's last
+    step (``FlightCore.last``) and the shell's link status; commands go to the core's commander.
+    ``complete`` is GcsEndpoint.complete (set after the endpoint exists)."""
 
     def __init__(self, app, params: ParamStore) -> None:
         self.app = app
@@ -41,101 +57,90 @@ class AutopilotVehicle:
 
     @property
     def commander(self):
-        """The app's current commander (a new one after a plant restart), or None."""
-        return self.app.commander
+        """The flight core's current commander (a new one after a plant restart)."""
+        return self.app.core.commander
+
+    @property
+    def _now_s(self) -> float:
+        return self.app.core.t_s
 
     # ---- telemetry --------------------------------------------------------------------------------
     def telemetry(self) -> VehicleTelemetry:
-        app = self.app
-        x = app.last_x
-        t_us = int(round(app.now_s * 1e6))
+        step = self.app.core.last
+        link = self.app.link_status()
         home = (self.params.get("HOME_LAT_DEG"), self.params.get("HOME_LON_DEG"), self.params.get("HOME_ALT_M"))
-        st = app.detector.estimate if hasattr(app.detector, "estimate") else app.status
+        if step is None or step.x is None:  # no plant yet: booting (as PX4 before its estimator runs)
+            t_us = int(round(self.app.now_s * 1e6))
+            return dataclasses.replace(VehicleTelemetry.idle_on_ground(t_us, *home), prearm_ok=False,
+                                       system_status=mavlink.MAV_STATE_BOOT)
+        x = step.x
+        t_us = int(round(step.t_s * 1e6))
+        st = step.estimate
         failure = DetectedFailure(st.motor, float(st.power_fraction)) if st.motor is not None else None
-        co = getattr(app, "last_commander", None)
-        phase = None if co is None else (bool(co.armed), int(co.landed_state), co.flight_mode)
+        co = step.commander
         # Home altitude: the commander's (set at arming); before that, the first measurement taken
         # on the ground (so altitudes do not jump at arming); none for an air start.
         home_up = 0.0
-        if self.commander is not None and self.commander.home is not None:
+        if self.commander.home is not None:
             home_up = float(self.commander.home.up_m)
         elif self._ground_up is not None:
             home_up = self._ground_up
-        elif x is not None and co is not None and int(co.landed_state) == mavlink.MAV_LANDED_STATE_ON_GROUND:
-            self._ground_up = home_up = float(x[11])
-        if x is None:  # no plant yet: booting (as PX4 before its estimator runs), not ready to arm
-            return dataclasses.replace(VehicleTelemetry.idle_on_ground(t_us, *home), prearm_ok=False,
-                                       system_status=mavlink.MAV_STATE_BOOT)
+        elif int(co.landed_state) == mavlink.MAV_LANDED_STATE_ON_GROUND:
+            self._ground_up = home_up = float(x[X_DZ])
         s = design_to_plant(x)
-        q = s[6:10] / np.linalg.norm(s[6:10])
-        from evtol.frames import quat_to_dcm
-
-        v_N = quat_to_dcm(q) @ s[3:6]
-        powers = app.last_power if app.last_power is not None else np.zeros(6)
-        limited = tuple(bool(f & 1) for f in (app.last_flags if app.last_flags is not None else np.zeros(6, int)))
-        if phase is None:
-            armed, landed, mode = (self.commander is None), mavlink.MAV_LANDED_STATE_UNDEFINED, FlightMode.IDLE
-            if self.commander is None:
-                landed, mode = mavlink.MAV_LANDED_STATE_IN_AIR, FlightMode.HOVER_HOLD
-        else:
-            armed, landed, mode = phase
-        status = mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY
-        if co is not None:
-            status = int(co.system_status)
-        elif failure is not None:
-            severe = failure.remaining_power_fraction < 0.2
-            status = mavlink.MAV_STATE_EMERGENCY if severe else mavlink.MAV_STATE_CRITICAL
-        if app.link_state.value == "failsafe":
+        q = s[QUAT_NB] / np.linalg.norm(s[QUAT_NB])
+        v_N = quat_to_dcm(q) @ s[VEL_B]
+        esc = step.esc
+        powers = esc.power_W if esc is not None else np.zeros(N_ROTORS)
+        flags = esc.flags.tolist() if esc is not None else [0] * N_ROTORS
+        limited = tuple(bool(int(f) & EscFlags.POWER_LIMIT) for f in flags)
+        status = int(co.system_status)
+        if link.state.value == "failsafe":
             status = mavlink.MAV_STATE_CRITICAL
-        out = app.last_output
-        running = co is None or co.u is None  # the MPC computes the command (not a ground phase)
-        refs = tuple(float(v) for v in out.dx_ref[2:6]) if (out is not None and running) else None
-        elec = app.electrical
-        volt = tuple(float(elec[i].voltage_V) if i in elec else math.nan for i in range(1, 7))
-        curr = tuple(float(elec[i].current_A) if i in elec else math.nan for i in range(1, 7))
-        temp = tuple(float(elec[i].temperature_C) if i in elec else math.nan for i in range(1, 7))
+        ctrl = step.control
+        refs = None
+        if ctrl is not None and ctrl.dx_ref is not None:
+            refs = tuple(float(v) for v in ctrl.dx_ref[X_VZ:X_YAW_RATE + 1])
+        elec = link.electrical
+        volt = tuple(float(elec[i].voltage_V) if i in elec else math.nan for i in range(1, N_ROTORS + 1))
+        curr = tuple(float(elec[i].current_A) if i in elec else math.nan for i in range(1, N_ROTORS + 1))
+        temp = tuple(float(elec[i].temperature_C) if i in elec else math.nan for i in range(1, N_ROTORS + 1))
         return VehicleTelemetry(
-            time_usec=t_us, armed=armed, landed_state=landed, system_status=status, flight_mode=mode,
+            time_usec=t_us, armed=bool(co.armed), landed_state=int(co.landed_state), system_status=status,
+            flight_mode=co.flight_mode,
             position_ned_m=(float(s[0]), float(s[1]), float(s[2]) + home_up),
             velocity_ned_m_s=(float(v_N[0]), float(v_N[1]), float(v_N[2])),
             attitude_q=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
-            roll_rad=float(x[6]), pitch_rad=float(x[7]), yaw_rad=float(x[8]),
+            roll_rad=float(x[X_ROLL]), pitch_rad=float(x[X_PITCH]), yaw_rad=float(x[X_YAW]),
             body_rates_rad_s=(float(s[10]), float(s[11]), float(s[12])),
-            rotor_speed_rad_s=tuple(float(v) for v in x[12:18]),
+            rotor_speed_rad_s=tuple(float(v) for v in x[X_ROTOR]),
             motor_power_W=tuple(float(v) for v in powers), motor_power_limited=limited,
             detected_failure=failure, home_lat_deg=home[0], home_lon_deg=home[1], home_alt_m=home[2],
             motor_voltage_V=volt, motor_current_A=curr, motor_temperature_degC=temp,
-            load_fraction=float(min(1.0, max(0.0, app.load_fraction))),
+            load_fraction=link.load_fraction,
             # Ready to arm: state measurements are coming from a connected plant.
-            prearm_ok=bool(app.link_state.value == "connected"),
+            prearm_ok=bool(link.state.value == "connected"),
             mpc_references=refs,
         )
 
     # ---- commands ---------------------------------------------------------------------------------
-    def arm(self, arm: bool, force: bool) -> CommandReply:
-        if self.commander is None:
-            return CommandOutcome(mavlink.MAV_RESULT_DENIED, "air start without a commander: always armed")
-        ok, why = (self.commander.arm(self.app.now_s, force) if arm else self.commander.disarm(self.app.now_s, force))
+    @staticmethod
+    def _outcome(res) -> CommandOutcome:
+        ok, why = res
         return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED, why)
+
+    def arm(self, arm: bool, force: bool) -> CommandReply:
+        c = self.commander
+        return self._outcome(c.arm(self._now_s, force) if arm else c.disarm(self._now_s, force))
 
     def takeoff(self, altitude_m: float) -> CommandReply:
-        if self.commander is None:
-            return CommandOutcome(mavlink.MAV_RESULT_DENIED, "no commander")
-        ok, why = self.commander.takeoff(altitude_m, self.app.now_s)
-        return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED, why)
+        return self._outcome(self.commander.takeoff(altitude_m, self._now_s))
 
     def land(self) -> CommandReply:
-        if self.commander is None:
-            return CommandOutcome(mavlink.MAV_RESULT_DENIED, "no commander")
-        ok, why = self.commander.land(self.app.now_s)
-        return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED, why)
+        return self._outcome(self.commander.land(self._now_s))
 
     def set_mode(self, mode: FlightMode) -> CommandReply:
-        if self.commander is None:
-            ok = mode is FlightMode.HOVER_HOLD
-            return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED, "")
-        ok, why = self.commander.set_mode(mode, self.app.now_s)
-        return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED, why)
+        return self._outcome(self.commander.set_mode(mode, self._now_s))
 
     def inject_failure(self, motor: int, failure_type: int, power: float | None) -> CommandReply:
         token = next(self._tokens)

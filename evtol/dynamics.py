@@ -263,6 +263,21 @@ def design_derivative(x: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray
 
 
 @njit(cache=True)
+def motor_input_limit(n_rad_s: float, p_avail_W: float, u_cap_rad_s2: float, spin_inertia_kg_m2: float) -> float:
+    """Eq. (14) for one motor: u_max = min(P_avail / (I_p n), u_cap) rad/s^2, the one implementation.
+
+    Power-limited above the corner speed, torque-limited below it (finite as n -> 0); zero available
+    power gives 0. The plant's ESCs (``input_limit``), the controller's limits and the fault detector's
+    healthy-motor model all call this.
+    """
+    if p_avail_W <= 0.0:
+        return 0.0
+    if n_rad_s * u_cap_rad_s2 * spin_inertia_kg_m2 <= p_avail_W:
+        return u_cap_rad_s2
+    return p_avail_W / (spin_inertia_kg_m2 * n_rad_s)
+
+
+@njit(cache=True)
 def input_limit(n: np.ndarray, p_avail_W: np.ndarray, p: np.ndarray) -> np.ndarray:
     """u_max (6,) rad/s^2 from rotor speeds n (6,) and available motor powers (6,) W, eq. (14).
 
@@ -273,13 +288,7 @@ def input_limit(n: np.ndarray, p_avail_W: np.ndarray, p: np.ndarray) -> np.ndarr
     ucap = p[P_UCAP]
     Ip = p[P_IP]
     for i in range(6):
-        ni = n[i]
-        if p_avail_W[i] <= 0.0:
-            out[i] = 0.0
-        elif ni * ucap * Ip <= p_avail_W[i]:
-            out[i] = ucap
-        else:
-            out[i] = p_avail_W[i] / (Ip * ni)
+        out[i] = motor_input_limit(n[i], p_avail_W[i], ucap, Ip)
     return out
 
 

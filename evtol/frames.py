@@ -51,14 +51,16 @@ POS_N = slice(0, 3)
 VEL_B = slice(3, 6)
 QUAT_NB = slice(6, 10)
 RATE_B = slice(10, 13)
-ROTOR_SPEED = slice(13, 19)
+S_N1 = 13  # s[13] = n1
+ROTOR_SPEED = slice(S_N1, S_N1 + N_INPUTS)
 
 # Table 3 indices (0-based) into the design vector x, shape (18,).
 X_VX, X_VY, X_VZ = 0, 1, 2
 X_PITCH_RATE, X_ROLL_RATE, X_YAW_RATE = 3, 4, 5
 X_ROLL, X_PITCH, X_YAW = 6, 7, 8
 X_DX, X_DY, X_DZ = 9, 10, 11
-X_ROTOR = slice(12, 18)
+X_N1 = 12  # x13 = n1; x13..x18 = n1..n6
+X_ROTOR = slice(X_N1, X_N1 + N_INPUTS)
 
 DESIGN_STATE_NAMES = (
     "vx_m_s", "vy_m_s", "vz_m_s", "pitch_rate_rad_s", "roll_rate_rad_s", "yaw_rate_rad_s",
@@ -172,3 +174,13 @@ def plant_rate_to_design(x: np.ndarray, sdot: np.ndarray) -> np.ndarray:
     xd[X_DZ] = -sdot[2]
     xd[12:18] = sdot[13:19]
     return xd
+
+
+@njit(cache=True)
+def all_finite(a: np.ndarray) -> bool:
+    """True if every entry of the float vector ``a`` is finite (one compiled pass; np.all(np.isfinite(a))
+    costs several microseconds of small-array overhead, this well under one)."""
+    for i in range(a.shape[0]):
+        if not np.isfinite(a[i]):
+            return False
+    return True

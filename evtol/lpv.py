@@ -12,9 +12,11 @@ A(rho) = A_i + (rho - i) (A_{i+1} - A_i). rho outside [1, 4] is clamped and repo
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from evtol.airframe import Airframe
 from evtol.dynamics import pack_params
@@ -32,16 +34,32 @@ def power_of_rho(rho: float) -> float:
     return (4.0 - rho) / 3.0
 
 
-def rho_from_speed(n_rad_s: float, hover_speed_rad_s: float) -> tuple[float, bool]:
-    """Eq. (3): rho = 1 + 3 (1 - (n / n_h)^3), clamped to [1, 4]. Returns (rho, clamped)."""
-    rho = 1.0 + 3.0 * (1.0 - (n_rad_s / hover_speed_rad_s) ** 3)
-    if not np.isfinite(rho):
+@njit(cache=True)
+def rho_of_speed(n_rad_s: float, hover_speed_rad_s: float) -> tuple[float, bool]:
+    """Eq. (3), the one implementation: rho = 1 + 3 (1 - (n / n_h)^3) clamped to [1, 4] (non-finite -> 1).
+
+    Returns (rho, clamped). Compiled, so that the controller's kernel calls it too; ``math.pow`` is the C
+    library's pow, as CPython's ``**``."""
+    rho = 1.0 + 3.0 * (1.0 - math.pow(n_rad_s / hover_speed_rad_s, 3.0))
+    if not math.isfinite(rho):
         return RHO_MIN, True
     if rho < RHO_MIN:
         return RHO_MIN, True
     if rho > RHO_MAX:
         return RHO_MAX, True
-    return float(rho), False
+    return rho, False
+
+
+@njit(cache=True)
+def rho_of_power_fraction(r: float) -> float:
+    """Eq. (3) at a failed motor's own equilibrium n = n_h r^(1/3): rho = 1 + 3 (1 - r)."""
+    return 1.0 + 3.0 * (1.0 - r)
+
+
+def rho_from_speed(n_rad_s: float, hover_speed_rad_s: float) -> tuple[float, bool]:
+    """Eq. (3) for Python callers (``rho_of_speed``): (rho as a Python float, clamped)."""
+    rho, clamped = rho_of_speed(float(n_rad_s), float(hover_speed_rad_s))
+    return float(rho), bool(clamped)
 
 
 @dataclass(frozen=True)

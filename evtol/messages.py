@@ -34,10 +34,12 @@ from evtol.frames import (  # noqa: F401  (re-exported: the state layouts)
     QUAT_NB,
     RATE_B,
     ROTOR_SPEED,
+    S_N1,
     VEL_B,
     X_DX,
     X_DY,
     X_DZ,
+    X_N1,
     X_PITCH,
     X_PITCH_RATE,
     X_ROLL,
@@ -126,3 +128,16 @@ class FailureStatus:
 
 
 HEALTHY: Final = FailureStatus()
+
+
+@dataclass(frozen=True)
+class FlightEvent:
+    """Something the flight software tells the pilot (a STATUSTEXT): when, who, how severe, what.
+
+    ``source`` names the component ("detector", "commander", "core"); ``text`` is one line.
+    """
+
+    t_s: float
+    source: str
+    severity: Severity
+    text: str

@@ -1,24 +1,27 @@
-"""In-process closed loop: plant core and autopilot core wired directly, no sockets.
+"""In-process closed loop: the plant core and the flight core (autopilot.core.FlightCore) wired directly.
 
-Same physics code and same flight-control code as the two processes; only the transport differs.
-The failure status is the scenario's (the paper assumes the failure known) unless a detector is
-given. Time series are recorded every step; ``metrics`` computes the paper's Table 5 numbers.
+Same physics code and the same flight software step as the two processes; only the transport differs:
+each step the plant's ESC report (``NonlinearPlant.telemetry``) and its state, with the rotor speeds as the
+ESCs report them, go into ``FlightCore.step``, and the commands it returns go into ``plant.step``. The
+failure status is the scenario's (the paper assumes the failure known, ``KnownFailure``) unless a fault
+detector is given. Time series are recorded every step; ``metrics`` computes the paper's Table 5 numbers.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from typing import Protocol
 
 import numpy as np
 
-from autopilot.controller import HoverController
+from autopilot.control import Controller, ControllerContext, ControlOutput, make_controller
+from autopilot.core import FlightCore, StatusSource
 from evtol.airframe import Airframe
+from evtol.frames import X_ROTOR
 from evtol.lpv import LPVFamily
-from evtol.messages import HEALTHY, FailureStatus
+from evtol.messages import HEALTHY, STEP_S, EscTelemetry, FailureStatus
 from sitl.metrics import RunResult, metrics  # noqa: F401  (re-exported)
-from sitl.plant_core import EscTelemetry, LpvPlant, NonlinearPlant, PlantConfig
+from sitl.plant_core import LpvPlant, NonlinearPlant, PlantConfig
 from sitl.scenario import Scenario
 
 
@@ -29,6 +32,33 @@ def scenario_status(scenario: Scenario, t_s: float) -> FailureStatus:
         return HEALTHY
     f = active[-1]
     return FailureStatus(f.motor, f.power)
+
+
+class KnownFailure:
+    """The paper's assumption as a ``StatusSource``: the scenario's failure is known from its start time on.
+
+    No events (nothing was detected); the estimate is the status itself."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.last_events: tuple = ()
+        self._starts = sorted({f.at_s for f in scenario.failures})
+        self.reset()
+
+    def update(self, t_s: float, u_cmd_prev: np.ndarray, telemetry: EscTelemetry | None) -> FailureStatus:
+        if not (self._from_s <= t_s < self._until_s):  # the status changes only when a failure starts
+            self._status = scenario_status(self.scenario, t_s)
+            self._from_s = max((a for a in self._starts if a <= t_s), default=-math.inf)
+            self._until_s = min((a for a in self._starts if a > t_s), default=math.inf)
+        return self._status
+
+    def reset(self) -> None:
+        self._status = HEALTHY
+        self._from_s, self._until_s = math.inf, -math.inf  # nothing cached
+
+    @property
+    def estimate(self) -> FailureStatus:
+        return self._status
 
 
 def make_plant(scenario: Scenario, airframe: Airframe, kind: str = "nonlinear", family: LPVFamily | None = None,
@@ -48,19 +78,22 @@ def make_plant(scenario: Scenario, airframe: Airframe, kind: str = "nonlinear", 
     raise ValueError(f"unknown plant {kind!r}; valid: nonlinear, lpv")
 
 
-class StatusSource(Protocol):
-    """Where the controller's FailureStatus comes from (the fault detector implements this).
-
-    ``update`` is called once per step, before the controller, with the simulated time, the command
-    sent on the previous step (6,) and the ESC telemetry of the step just taken (None at k = 0).
-    """
-
-    def update(self, t_s: float, u_cmd_prev: np.ndarray, telemetry: EscTelemetry | None) -> FailureStatus: ...
+def flight_core(airframe: Airframe, controller: Controller | str, status_source: StatusSource | None = None,
+                scenario: Scenario | None = None, params: dict | None = None) -> FlightCore:
+    """A FlightCore for an in-process run: ``controller`` an instance or a spec (``autopilot.control``),
+    ``status_source`` None = the scenario's known failure."""
+    if isinstance(controller, str):
+        controller = make_controller(controller, ControllerContext(airframe, params or {}))
+    if status_source is None:
+        if scenario is None:
+            raise ValueError("give a status_source or the scenario whose failure is known")
+        status_source = KnownFailure(scenario)
+    return FlightCore(airframe, controller, status_source)
 
 
 def run_closed_loop(
     scenario: Scenario,
-    controller: HoverController,
+    controller: Controller | FlightCore,
     plant_airframe: Airframe,
     *,
     plant: str = "nonlinear",
@@ -68,18 +101,29 @@ def run_closed_loop(
     controller_name: str = "ampc",
     status_source: StatusSource | None = None,
     plant_config: dict | None = None,
+    airframe: Airframe | None = None,
 ) -> RunResult:
     """Run the scenario for duration_s (default: the scenario's) and record everything.
 
-    ``status_source`` None uses the scenario's known failure (the paper's assumption); otherwise
-    it is asked every step (a fault detector). ``plant_config`` adds PlantConfig fields (noise, seed).
+    ``controller`` is a Controller (a FlightCore is built around it with the autopilot's ``airframe``,
+    default the plant's, and ``status_source``: None uses the scenario's known failure, the paper's
+    assumption, otherwise e.g. a fault detector) or a ready FlightCore. ``plant_config`` adds PlantConfig
+    fields (noise, seed).
     """
+    if isinstance(controller, FlightCore):
+        core = controller
+    else:
+        core = FlightCore(airframe or plant_airframe, controller,
+                          status_source if status_source is not None else KnownFailure(scenario))
     dur = scenario.duration_s if duration_s is None else duration_s
-    fam = controller.families.get(scenario.failures[0].motor) if (plant == "lpv" and scenario.failures) else None
-    if plant == "lpv" and plant_airframe is not controller.airframe:
-        fam = None
+    fam = None
+    families = getattr(core.controller, "families", None)
+    if plant == "lpv" and scenario.failures and core.airframe is plant_airframe and isinstance(families, dict):
+        fam = families.get(scenario.failures[0].motor)
     pl = make_plant(scenario, plant_airframe, plant, fam, **(plant_config or {}))
     dt = pl.config.dt_s
+    if abs(dt - STEP_S) > 1e-15:
+        raise ValueError(f"the flight core steps at {STEP_S} s; the plant at {dt} s")
     K = int(round(dur / dt))
     t = np.arange(K + 1) * dt
     X = np.empty((K + 1, 18))
@@ -95,36 +139,40 @@ def run_closed_loop(
     Ip = plant_airframe.rotor_spin_kg_m2
     perf = time.perf_counter
     statuses = []
+    nan4 = np.full(4, np.nan)
     wall0 = perf()
-    u_prev = np.full(6, plant_airframe.hover_input_rad_s2)
-    telem = None
+    step = core.step
     for k in range(K + 1):
         x = pl.design_state()
-        if status_source is None:
-            status = scenario_status(scenario, k * dt)
-        else:
-            status = status_source.update(k * dt, u_prev, telem)
-        statuses.append(status)
+        esc = pl.telemetry()
+        x[X_ROTOR] = esc.rotor_speed_rad_s  # measured as the ESCs report them (the same values without noise)
         t0 = perf()
-        out = controller.update(x, status)
+        out = step(k * dt, x, esc)
         t1 = perf()
         step_s[k] = t1 - t0
-        if out.solved or out.qp_status not in ("plan",):
+        statuses.append(out.status)
+        ctrl: ControlOutput | None = out.control
+        if ctrl is not None and (ctrl.solved or ctrl.qp_status not in ("plan",)):
             solve_s.append(t1 - t0)
         X[k] = x
         U[k] = out.u
         UMT[k] = pl.input_limit()
-        UMC[k] = out.u_max
-        RHO[k] = out.rho
-        REF[k] = out.dx_ref[2:6]
+        if ctrl is not None:
+            UMC[k] = ctrl.u_max if ctrl.u_max is not None else out.u_max
+            RHO[k] = ctrl.rho
+            REF[k] = ctrl.dx_ref[2:6] if ctrl.dx_ref is not None else nan4
+        else:
+            UMC[k] = np.nan
+            RHO[k] = np.nan
+            REF[k] = nan4
         if k < K:
             pl.step(out.u)
-            u_prev = out.u
-            telem = pl.telemetry()
-            P[k] = 100.0 * Ip * telem.u_applied_rad_s2 * x[12:18] / ph
+            n_apply, _, u_applied = pl.applied()
+            P[k] = 100.0 * Ip * u_applied * n_apply / ph
         else:
             P[k] = P[k - 1] if k > 0 else 100.0
     wall = perf() - wall0
+    c = core.counters
     return RunResult(
         case=scenario.name,
         controller=controller_name,
@@ -141,9 +189,7 @@ def run_closed_loop(
         solve_s=np.asarray(solve_s),
         step_s=step_s,
         wall_s=wall,
-        qp_failures=controller.counters.qp_failures,
-        fallback_steps=controller.counters.fallback_steps,
+        qp_failures=c.qp_failures,
+        fallback_steps=c.fallback_steps,
         statuses=tuple(statuses),
     )
-
-

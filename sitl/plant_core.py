@@ -36,9 +36,9 @@ from evtol.dynamics import (
     plant_derivative,
     rk4_step,
 )
-from evtol.frames import design_to_plant, plant_to_design, quat_to_dcm
+from evtol.frames import ROTOR_SPEED, S_N1, X_ROTOR, design_to_plant, plant_to_design, quat_to_dcm
 from evtol.lpv import LPVFamily, build_family, rho_from_speed
-from evtol.messages import N_ROTORS, EscFlags
+from evtol.messages import N_ROTORS, EscFlags, EscTelemetry
 from sitl.esc import MotorFailure, available_power_W
 
 FLAG_POWER_LIMIT = int(EscFlags.POWER_LIMIT)  # module constants: numba reads them at compile time
@@ -83,7 +83,7 @@ def _esc_limits(u_cmd, n, p_avail_W, p):
 def _step_kernel(s, u_cmd, p_avail_W, p, dt):
     """One plant step in one compiled call: (s after dt, u_max (6,) and applied u (6,) at the start of
     the step, limit flags (6,), specific force (3,) at the new state with the applied u)."""
-    umax, u_applied, flags = _esc_limits(u_cmd, s[13:19], p_avail_W, p)
+    umax, u_applied, flags = _esc_limits(u_cmd, s[S_N1:S_N1 + 6], p_avail_W, p)
     s_new = rk4_step(s, u_cmd, p_avail_W, p, dt)
     return s_new, umax, u_applied, flags, specific_force_B(s_new, u_applied, p)
 
@@ -144,17 +144,6 @@ class PlantConfig:
 
 
 @dataclass(frozen=True)
-class EscTelemetry:
-    """What the six ESCs report for one step. Arrays have shape (6,)."""
-
-    step: int
-    rotor_speed_rad_s: np.ndarray
-    power_W: np.ndarray
-    u_applied_rad_s2: np.ndarray
-    flags: np.ndarray
-
-
-@dataclass(frozen=True)
 class GearLoads:
     """Landing-gear state. Arrays (4,), contact points in airframe order (FR, FL, RR, RL).
 
@@ -205,11 +194,12 @@ class NonlinearPlant:
             self.s[11] = config.pitch_rate_rad_s
             self._c.u_cmd[:] = self.af.hover_input_rad_s2
             self._c.u_applied[:] = self.af.hover_input_rad_s2
-        self._n_at_apply = self.s[13:19].copy()
+        self._n_at_apply = self.s[ROTOR_SPEED].copy()
         # (start, end, powers): available power is constant for t in [start, end) (see _available)
         self._avail: tuple[float, float, np.ndarray] | None = None
         self._u_max_at_apply = self.input_limit()
         self._sf_for: tuple[np.ndarray, np.ndarray] | None = None  # (state, specific force) of the last step
+        self._report: EscTelemetry | None = None  # the ESC report of the current step, once made
 
     # ---- interface shared with LpvPlant ------------------------------------------------------
     @property
@@ -229,7 +219,7 @@ class NonlinearPlant:
         return plant_to_design(self.s)
 
     def rotor_speeds(self) -> np.ndarray:
-        return self.s[13:19].copy()
+        return self.s[ROTOR_SPEED].copy()
 
     def available_power_W(self) -> np.ndarray:
         """Available power per motor now, W, shape (6,) (a fresh array)."""
@@ -248,7 +238,7 @@ class NonlinearPlant:
 
     def input_limit(self) -> np.ndarray:
         """The true u_max (6,) at this instant (eq. 14 with the real remaining power)."""
-        return input_limit(self.s[13:19], self._available(), self.p)
+        return input_limit(self.s[ROTOR_SPEED], self._available(), self.p)
 
     def applied(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Of the last step, at its start: rotor speeds n (6,) rad/s, the true u_max (6,) and the applied
@@ -279,26 +269,34 @@ class NonlinearPlant:
         self._avail = None
 
     def telemetry(self) -> EscTelemetry:
-        """ESC reports for the step just taken: speed and shaft power I_p u n (noisy if configured).
+        """What the six ESCs report at the current step k (``evtol.messages.EscTelemetry``): the rotor speeds
+        now, and the shaft power I_p u n and limit flags of the step just taken (u the applied input, n the
+        speed at that step's start), with the configured noise.
 
-        The rotor speed is the one at the start of the applied step (what the ESC measured while it
-        applied u), so power = speed x torque is consistent within one report.
+        The report of a step is made once (its noise drawn once, speeds then powers, from the plant's seeded
+        generator) and returned again on later calls in the same step: the plant process and the in-process
+        harness see the same report, however often they ask (a lockstep resend included).
         """
-        n = self._n_at_apply.copy()
-        u = self._c.u_applied.copy()
-        power = self.af.rotor_spin_kg_m2 * u * n
+        k = self._c.k
+        rep = self._report
+        if rep is not None and rep.step == k:
+            return rep
+        n = self.s[S_N1:S_N1 + N_ROTORS].copy()
+        power = self.af.rotor_spin_kg_m2 * self._c.u_applied * self._n_at_apply
         cfg = self.config
         if cfg.esc_speed_noise_rad_s > 0:
             n = n + self.rng.normal(0.0, cfg.esc_speed_noise_rad_s, N_ROTORS)
         if cfg.esc_power_noise_W > 0:
             power = power + self.rng.normal(0.0, cfg.esc_power_noise_W, N_ROTORS)
-        return EscTelemetry(self._c.k, n, power, u, self._c.flags.copy())
+        rep = EscTelemetry(k, n, power, self._c.flags.copy())
+        self._report = rep
+        return rep
 
     def step(self, u_cmd: np.ndarray) -> None:
         """Advance one dt with commands u_cmd (6,). Non-finite commands are refused (previous held)."""
         u_cmd = self._accept(u_cmd)
         p_avail = self._available()
-        self._n_at_apply = self.s[13:19].copy()
+        self._n_at_apply = self.s[ROTOR_SPEED].copy()
         s_new, self._u_max_at_apply, self._c.u_applied, self._c.flags, sf_B = _step_kernel(
             self.s, u_cmd, p_avail, self.p, self.config.dt_s
         )
@@ -350,7 +348,7 @@ class LpvPlant(NonlinearPlant):
 
     def step(self, u_cmd: np.ndarray) -> None:
         u_cmd = self._accept(u_cmd)
-        n = self.x[12:18]
+        n = self.x[X_ROTOR]
         self._n_at_apply = n.copy()
         p_avail = self._available()
         self._u_max_at_apply, u, self._c.flags = _esc_limits(u_cmd, n, p_avail, self.p)
@@ -358,7 +356,7 @@ class LpvPlant(NonlinearPlant):
         rho, _ = rho_from_speed(float(n[self.motor - 1]), self.af.hover_speed_rad_s)
         m = self.family.evaluate(rho)
         self.x = m.x0 + m.A @ (self.x - m.x0) + m.B @ (u - m.u0)
-        self.x[12:18] = np.maximum(self.x[12:18], 0.0)
+        self.x[X_ROTOR] = np.maximum(self.x[X_ROTOR], 0.0)
         self.s = design_to_plant(self.x)
         self._c.k += 1
         self._c.counters.steps += 1

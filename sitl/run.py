@@ -1,7 +1,9 @@
-"""python -m sitl.run --case NAME [--controller ampc|mpc] [--plant nonlinear|lpv] [--duration S] [--json] [--out DIR]
+"""python -m sitl.run --case NAME|FILE.toml [--controller ampc|mpc|lqr|pkg.mod:Class] [--plant nonlinear|lpv] [--json]
 
-Runs one of the paper's scenarios in process (plant core + autopilot core, no sockets) and reports the
-paper's Table 5 metrics. ``--out DIR`` writes the time series (CSV) and PNG figures there.
+Runs a scenario in process (the plant core + the flight core, no sockets) and reports the paper's Table 5
+metrics. ``--case`` takes a shipped scenario's name or the path of your own scenario file (docs/scenarios.md);
+``--controller`` a shipped controller or your own class (docs/controllers.md). ``--out DIR`` writes the time
+series (CSV) and PNG figures there.
 """
 
 from __future__ import annotations
@@ -13,23 +15,38 @@ from pathlib import Path
 
 import numpy as np
 
-from autopilot.config import PresetError, controller_config, load_preset, preset_names
-from autopilot.controller import HoverController
+from autopilot.config import PresetError, load_preset, preset_names
+from autopilot.control import (
+    CONTROLLER_HELP,
+    Controller,
+    ControllerContext,
+    ControllerSpecError,
+    implied_params,
+    make_controller,
+)
 from evtol.airframe import AirframeError, load_airframe
 from evtol.cli import CliError, Parser, positive_seconds, run_cli
-from evtol.frames import DESIGN_STATE_NAMES
+from evtol.frames import DESIGN_STATE_NAMES, X_ROTOR
 from sitl.harness import RunResult, metrics, run_closed_loop
-from sitl.scenario import ScenarioError, load_scenario, scenario_names
+from sitl.scenario import MAX_DURATION_S, ScenarioError, load_scenario, scenario_names
 
-CONTROLLERS = ("ampc", "mpc")
 PLANTS = ("nonlinear", "lpv")
-MAX_DURATION_S = 600.0
 
 
-def build_controller(af, controller: str, preset: str) -> HoverController:
+def controller_params(controller: str, preset: str, params: dict | None = None) -> dict[str, float]:
+    """The parameter values a run uses: the preset's, what the controller choice implies (MPC_MODE for
+    ampc / mpc), then ``params`` (NAME -> value)."""
     values = load_preset(preset)
-    values["MPC_MODE"] = 0.0 if controller == "ampc" else 1.0
-    return HoverController(af, controller_config(values))
+    values.update(implied_params(controller))
+    values.update(params or {})
+    return values
+
+
+def build_controller(af, controller: str, preset: str, params: dict | None = None,
+                     families: dict | None = None) -> Controller:
+    """The controller named ``controller`` (shipped or ``pkg.mod:Class``) with the preset's parameters."""
+    return make_controller(controller, ControllerContext(af, controller_params(controller, preset, params),
+                                                         _families=families))
 
 
 def run_case(
@@ -57,7 +74,7 @@ def run_case(
 
         source = FaultDetector(af)
     res = run_closed_loop(sc, ctl, plant_af, plant=plant, duration_s=duration_s, controller_name=controller,
-                          status_source=source)
+                          status_source=source, airframe=af)
     m = metrics(res)
     m["preset"] = preset
     m["failure_status"] = "detector" if detector else "known"
@@ -82,7 +99,7 @@ def write_outputs(res: RunResult, out: Path) -> list[Path]:
     paths.append(
         plots.plot_rates_with_refs([(res.controller, res.t_s, res.x, res.ref)], out / f"{stem}_rates.png", title)
     )
-    paths.append(plots.plot_rotor_speeds([(res.controller, res.t_s, res.x[:, 12:18])], out / f"{stem}_rotors.png",
+    paths.append(plots.plot_rotor_speeds([(res.controller, res.t_s, res.x[:, X_ROTOR])], out / f"{stem}_rotors.png",
                                          title))
     paths.append(plots.plot_motor_power(res.t_s, res.power_pct, out / f"{stem}_power.png", title))
     paths.append(plots.plot_vertical([(res.controller, res.t_s, res.x)], out / f"{stem}_vertical.png", title))
@@ -91,8 +108,9 @@ def write_outputs(res: RunResult, out: Path) -> list[Path]:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = Parser(prog="python -m sitl.run", description=__doc__.splitlines()[2])
-    ap.add_argument("--case", required=True, help=f"scenario: {', '.join(scenario_names())}")
-    ap.add_argument("--controller", default="ampc", help="ampc (adaptive LPV-MPC) or mpc (model fixed at rho = 1)")
+    ap.add_argument("--case", required=True,
+                    help=f"scenario: {', '.join(scenario_names())}, or the path of a scenario .toml file")
+    ap.add_argument("--controller", default="ampc", help=CONTROLLER_HELP)
     ap.add_argument("--plant", default="nonlinear", help="nonlinear (rigid body) or lpv (the LPV model, Fig. 5)")
     ap.add_argument("--duration", type=positive_seconds, default=None, help="seconds (default: the scenario's)")
     ap.add_argument("--preset", default="paper", help=f"controller tuning: {', '.join(preset_names())}")
@@ -107,8 +125,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.controller not in CONTROLLERS:
-        raise CliError(f"unknown controller {args.controller!r}; valid: {', '.join(CONTROLLERS)}")
     if args.plant not in PLANTS:
         raise CliError(f"unknown plant {args.plant!r}; valid: {', '.join(PLANTS)}")
     if args.duration is not None and args.duration > MAX_DURATION_S:
@@ -116,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         res, m = run_case(args.case, args.controller, args.plant, args.duration, args.preset,
                           args.airframe, args.plant_airframe, args.detector)
-    except (ScenarioError, PresetError, AirframeError, OSError) as exc:
+    except (ScenarioError, PresetError, AirframeError, ControllerSpecError, OSError) as exc:
         raise CliError(str(exc)) from None
     if args.out is not None:
         m["outputs"] = [str(p) for p in write_outputs(res, args.out)]

@@ -22,16 +22,16 @@ from autopilot.commander import (
     CommanderConfig,
     LandedState,
     Phase,
-    flight_step,
     profile_step,
 )
 from autopilot.controller import HoverController
+from autopilot.core import FlightCore, KnownStatus
 from autopilot.vehicle_api import FlightMode
 from evtol.airframe import load_airframe
 from evtol.dynamics import ground_state, hover_state, static_gear_deflection_m
 from evtol.frames import plant_to_design
 from evtol.lpv import build_family
-from evtol.messages import HEALTHY, FailureStatus
+from evtol.messages import HEALTHY, FailureStatus, Severity
 from sitl.esc import MotorFailure
 from sitl.plant_core import NonlinearPlant, PlantConfig
 
@@ -75,12 +75,15 @@ class Record:
 
 def _fly(af, plant: NonlinearPlant, commander: Commander, controller: HoverController, script, max_s: float,
          *, stop_after_disarm_s: float | None = None, status_at=None, measure=None) -> Record:
-    """Run plant + commander + controller. ``script(t, phase, commander) -> name or None`` issues
+    """Run plant + commander + controller through the flight core (autopilot.core.FlightCore, a known
+    failure status). ``script(t, phase, commander) -> name or None`` issues
     commands; ``status_at(t)`` gives the FailureStatus; ``measure(t, x) -> x or None`` can drop
     measurements. Stops at max_s, or stop_after_disarm_s after an auto-disarm."""
     n = int(round(max_s / DT_S))
     T, X, U, N, P, L, E, R = [], [], [], [], [], [], [], {}
-    u_prev = np.zeros(6) if plant.config.on_ground else np.full(6, af.hover_input_rad_s2)
+    source = KnownStatus()
+    core = FlightCore(af, controller, source, commander.config)
+    core.commander = commander  # the test's own commander (some are started in the air before the run)
     stop_k = None
     phase = commander.phase
     for k in range(n):
@@ -91,10 +94,11 @@ def _fly(af, plant: NonlinearPlant, commander: Commander, controller: HoverContr
             R[name] = _COMMANDS[name](commander, t)
         status = status_at(t) if status_at else HEALTHY
         xm = measure(t, x) if measure else x
-        st = flight_step(commander, controller, t, xm, status, u_prev)
+        source.status = status
+        st = core.step(t, xm, plant.telemetry())
         out = st.commander
         phase = out.phase
-        E += [(t, e) for e in out.events]
+        E += [(t, e.text) for e in out.events]
         T.append(t)
         X.append(x)
         U.append(st.u)
@@ -102,7 +106,6 @@ def _fly(af, plant: NonlinearPlant, commander: Commander, controller: HoverContr
         P.append(out.phase)
         L.append(out.landed_state)
         plant.step(st.u)
-        u_prev = st.u
         if stop_after_disarm_s is not None and stop_k is None and k > 0 and out.phase is Phase.DISARMED \
                 and P[-2] is not Phase.DISARMED:
             stop_k = k + int(round(stop_after_disarm_s / DT_S))
@@ -348,11 +351,12 @@ def test_motor_failure_is_reported_and_does_not_change_the_phase(airframe):
     c.update(0.001, _x_hover(airframe))
     out = c.update(0.002, _x_hover(airframe), FAILURE)
     assert out.phase is Phase.HOVER_HOLD and out.u is None
-    assert out.events == ("motor 1 failure reported: 33% left",)
+    assert [e.text for e in out.events] == ["motor 1 failure reported: 33% left"]
+    assert out.events[0].severity is Severity.WARNING and out.events[0].source == "commander"
     assert out.failure == FAILURE and out.system_status == mavlink.MAV_STATE_CRITICAL
     out = c.update(0.003, _x_hover(airframe), FailureStatus(1, 0.0))
     assert out.system_status == mavlink.MAV_STATE_EMERGENCY and out.phase is Phase.HOVER_HOLD
-    assert c.update(0.004, _x_hover(airframe)).events == ("motor failure cleared",)
+    assert [e.text for e in c.update(0.004, _x_hover(airframe)).events] == ["motor failure cleared"]
 
 
 def test_preflight_auto_disarm_after_10s_armed_without_takeoff(airframe):
@@ -371,7 +375,7 @@ def test_state_measurement_lost_on_the_ground_disarms(airframe):
         out = c.update(k * DT_S, None)
         if out.phase is Phase.DISARMED:
             break
-    assert out.phase is Phase.DISARMED and "lost" in out.events[0]
+    assert out.phase is Phase.DISARMED and "lost" in out.events[0].text
     assert 0.2 <= k * DT_S <= 0.21
 
 
@@ -381,7 +385,7 @@ def test_spoolup_timeout_aborts_the_takeoff_when_rotors_do_not_spin_up(airframe)
     x = _x_ground(airframe)  # rotors never turn: a dead ESC bus
     events = []
     for k in range(2, 9_500):
-        events += c.update(k * DT_S, x).events
+        events += [e.text for e in c.update(k * DT_S, x).events]
     assert c.phase is Phase.ARMED_IDLE
     assert any("did not reach hover speed" in e for e in events)
 

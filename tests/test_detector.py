@@ -1,7 +1,8 @@
 """Fault detector (autopilot/detector.py): finds the failed motor and its remaining power from ESC telemetry.
 
 Two layers: synthetic telemetry (the plant core driven open loop, or a bare rotor model), fast; and the
-in-process closed loop with the detector as the status source and the paper preset controller.
+in-process closed loop with the detector as the status source and the paper preset controller. The compiled
+step (autopilot.detector_kernel.detector_step) is compared with its numpy reference step by step.
 """
 
 from __future__ import annotations
@@ -12,25 +13,25 @@ import numpy as np
 import pytest
 
 from autopilot.controller import HoverController
+from autopilot.core import FlightCore
 from autopilot.detector import (
     EVENT_ESTIMATE,
-    EVENT_ESTIMATE_STEP,
     EVENT_LOST,
     EVENT_RESTORED,
     DetectionEvent,
     DetectorConfig,
     DetectorConfigError,
-    DetectorCounters,
     FaultDetector,
     check_params,
     param_table,
 )
+from autopilot.detector_kernel import detector_step, detector_step_reference
 from evtol.airframe import Airframe
 from evtol.dynamics import esc_apply, pack_params
-from evtol.messages import HEALTHY, N_ROTORS, FailureStatus
+from evtol.messages import HEALTHY, EscTelemetry
 from sitl.esc import MotorFailure
 from sitl.harness import make_plant, metrics, run_closed_loop
-from sitl.plant_core import EscTelemetry, NonlinearPlant, PlantConfig
+from sitl.plant_core import NonlinearPlant, PlantConfig
 from sitl.run import build_controller
 from sitl.scenario import Scenario, load_scenario
 
@@ -42,19 +43,20 @@ DT = 1e-3
 def open_loop(af, commands, failures=(), *, events=None, config=None, plant_extra=None):
     """Drive the plant core open loop: commands(k, plant) -> u (6,); returns (detector, plant, statuses).
 
-    The same ordering as sitl.harness: at step k the detector sees the telemetry of step k - 1 and the
-    command sent in it. ``events`` maps a step index to a callable(plant) run before that step.
+    The same ordering as the flight core: at step k the detector sees the ESC report of step k (speeds now,
+    power over step k - 1) and the command sent on step k - 1. ``events`` maps a step index to a
+    callable(plant) run before that step.
     """
     plant = NonlinearPlant(PlantConfig(airframe=af, failures=tuple(failures), **(plant_extra or {})))
     det = FaultDetector(af, config)
-    u_prev, tel, statuses = np.full(6, af.hover_input_rad_s2), None, []
+    u_prev, statuses = np.full(6, af.hover_input_rad_s2), []
     for k in range(len(commands) if not callable(commands) else commands.steps):
         if events and k in events:
             events[k](plant)
-        statuses.append(det.update(k * DT, u_prev, tel))
+        statuses.append(det.update(k * DT, u_prev, plant.telemetry()))
         u = commands(k, plant) if callable(commands) else commands[k]
         plant.step(u)
-        u_prev, tel = np.asarray(u, dtype=float), plant.telemetry()
+        u_prev = np.asarray(u, dtype=float)
     return det, plant, statuses
 
 
@@ -193,12 +195,13 @@ def test_a_dead_motor_at_standstill_is_found_by_the_speed_residual(airframe):
     det = FaultDetector(airframe)
     n = np.zeros(6)
     u_cmd = np.full(6, airframe.hover_input_rad_s2)
-    tel = None
+    tel = EscTelemetry(0, n.copy(), np.zeros(6), np.zeros(6, dtype=int))
     for k in range(100):
         det.update(k * DT, u_cmd, tel)
         u = esc_apply(u_cmd, n, p_avail, p)
-        tel = EscTelemetry(k + 1, n.copy(), Ip * u * n, u, np.zeros(6, dtype=int))
+        power = Ip * u * n
         n = n + DT * (-K * n**2 + u)
+        tel = EscTelemetry(k + 1, n.copy(), power, np.zeros(6, dtype=int))
     (ev,) = lost(det)
     assert ev.motor == 4 and ev.channel == "speed" and ev.power_fraction == 0.0
     assert ev.t_s <= 0.020  # 12 steps for the window sum to pass FD_SPD_TOL, then the debounce
@@ -246,18 +249,22 @@ def test_missing_malformed_and_out_of_order_telemetry_is_counted_and_dropped(air
     det = FaultDetector(airframe)
     u = np.full(6, airframe.hover_input_rad_s2)
     n = np.full(6, airframe.hover_speed_rad_s)
-    good = EscTelemetry(1, n, np.full(6, airframe.hover_power_W), u, np.zeros(6, dtype=int))
-    assert det.update(0.0, u, None) == HEALTHY
-    assert det.update(0.001, u, good) == HEALTHY
-    bad = [dataclasses.replace(good, step=2, power_W=np.full(6, np.nan)),
-           dataclasses.replace(good, step=2, rotor_speed_rad_s=np.zeros(5)),
+    good = EscTelemetry(1, n, np.full(6, airframe.hover_power_W), np.zeros(6, dtype=int))
+    assert det.update(0.0, u, None) == HEALTHY  # none: counted
+    assert det.update(0.001, u, good) == HEALTHY  # the first report only gives speeds
+    assert det.update(0.002, u, dataclasses.replace(good, step=2)) == HEALTHY  # a paired sample
+    bad = [dataclasses.replace(good, step=3, power_W=np.full(6, np.nan)),  # pairs, then the kernel refuses it
+           dataclasses.replace(good, step=4, rotor_speed_rad_s=np.zeros(5)),  # wrong shape
            "not telemetry"]
     for b in bad:
         assert det.update(0.002, u, b) == HEALTHY
-    assert det.update(0.002, np.array([np.inf] * 6), dataclasses.replace(good, step=2)) == HEALTHY
-    assert det.update(0.003, u, dataclasses.replace(good, step=7)) == HEALTHY  # a gap: window restarts
+    assert det.update(0.003, u, dataclasses.replace(good, step=5)) == HEALTHY  # after a bad one: speeds only
+    assert det.update(0.004, np.array([np.inf] * 6), dataclasses.replace(good, step=6)) == HEALTHY  # bad command
+    assert det.update(0.005, u, dataclasses.replace(good, step=9)) == HEALTHY  # a gap: speeds only, window restarts
+    assert det.update(0.006, u, dataclasses.replace(good, step=10)) == HEALTHY
     c = det.counters
-    assert (c.no_telemetry, c.bad_telemetry, c.step_gaps, c.detections) == (1, 4, 1, 0)
+    assert (c.no_telemetry, c.bad_telemetry, c.step_gaps, c.unpaired, c.detections) == (1, 4, 1, 3, 0)
+    assert det.last_events == () and det.events == []
 
 
 def test_event_texts_are_statustext_ready():
@@ -299,14 +306,13 @@ def test_closed_loop_restore_is_found_by_the_next_probe_pulse(airframe, paper_co
     cfg = DetectorConfig(probe_period_s=0.5)
     sc = Scenario("restore", "", 1.0, (MotorFailure(1, 0.33, at_s=0.2),))
     pl = make_plant(sc, airframe)
-    ctl, det = paper_controller(), FaultDetector(airframe, cfg)
-    u_prev, tel = np.full(6, airframe.hover_input_rad_s2), None
+    det = FaultDetector(airframe, cfg)
+    core = FlightCore(airframe, paper_controller(), det)
     for k in range(1000):
         if k == 500:  # restore at 0.5 s; probe pulses at 0.705 s, 1.205 s, ...
             pl.restore(1)
-        out = ctl.update(pl.design_state(), det.update(k * DT, u_prev, tel))
+        out = core.step(k * DT, pl.design_state(), pl.telemetry())
         pl.step(out.u)
-        u_prev, tel = out.u, pl.telemetry()
     assert [(e.kind, e.motor) for e in det.events] == [(EVENT_LOST, 1), (EVENT_RESTORED, 1)]
     latch, restored = det.events[0].t_s, det.events[1].t_s
     assert latch + 0.5 <= restored <= latch + 0.5 + 0.03  # the first pulse after the restore at 0.5 s
@@ -334,286 +340,10 @@ def test_closed_loop_case3_with_the_detector_recovers_like_the_known_failure(air
 
 # ---------------------------------------------------------------------------------------------- the compiled core
 # against the numpy formulation it replaced
-class NumpyReferenceDetector:
-    """The detector's numpy formulation before the numba kernel, verbatim: the reference that
-    ``FaultDetector`` must reproduce (statuses, events, counters, estimates)."""
-
-    def __init__(self, airframe: Airframe, config: DetectorConfig | None = None) -> None:
-        self._config = config or DetectorConfig()
-        if not isinstance(self._config, DetectorConfig):
-            raise TypeError(f"config must be a DetectorConfig, got {type(self._config).__name__}")
-        self.airframe = airframe
-        self._Ip = airframe.rotor_spin_kg_m2
-        self._K = airframe.resistant_coefficient_1_rad
-        self._Ph = airframe.hover_power_W
-        self._P_peak = airframe.peak_power_ratio * airframe.hover_power_W
-        self._u_cap = airframe.torque_cap_input_rad_s2
-        self.events: list[DetectionEvent] = []
-        self.counters = DetectorCounters()
-        self.reset()
-
-    @property
-    def config(self) -> DetectorConfig:
-        return self._config
-
-    @config.setter
-    def config(self, config: DetectorConfig) -> None:
-        """Change the parameters in flight (FD_* set over MAVLink): latched motors and their estimates
-        are kept; a new speed-window length restarts the speed window; FD_EN = 0 publishes healthy at
-        the next update and forgets every latch."""
-        if not isinstance(config, DetectorConfig):
-            raise TypeError(f"config must be a DetectorConfig, got {type(config).__name__}")
-        resize = config.speed_window_steps != self._config.speed_window_steps
-        self._config = config
-        if resize:
-            self._ring = np.zeros((config.speed_window_steps, N_ROTORS))
-            self._restart_speed_window()
-
-    # ---- state ---------------------------------------------------------------------------
-    def reset(self) -> None:
-        """Forget everything: all motors healthy (events and counters are kept)."""
-        c = self.config
-        W = c.speed_window_steps
-        self._suspect = np.zeros(N_ROTORS, dtype=int)
-        self._suspect_r_sum = np.zeros(N_ROTORS)
-        self._suspect_pwr = np.zeros(N_ROTORS, dtype=bool)
-        self._ring = np.zeros((W, N_ROTORS))
-        self._ring_pos = 0
-        self._ring_count = 0
-        self._prev_n: np.ndarray | None = None
-        self._prev_u_exp: np.ndarray | None = None
-        self._last_step: int | None = None
-        self._r_f = np.ones(N_ROTORS)
-        self._d_f = np.zeros(N_ROTORS)
-        self._latched = np.zeros(N_ROTORS, dtype=bool)
-        self._r_hat = np.ones(N_ROTORS)
-        self._r_basis = np.ones(N_ROTORS)
-        self._r_event = np.ones(N_ROTORS)
-        self._raise = np.zeros(N_ROTORS, dtype=int)
-        self._probe_step0: int | None = None  # step of the latch that started the probe clock
-        self._probing = False
-        self._status = HEALTHY
-
-    @property
-    def status(self) -> FailureStatus:
-        """The published status (what the controller is given)."""
-        return self._status
-
-    @property
-    def estimate(self) -> FailureStatus:
-        """The published motor with its estimated fraction r_hat (without FD_PROBE): what to report to
-        the ground (e.g. NAMED_VALUE FD_PWR), while ``status`` is what the controller is given."""
-        if self._status.motor is None:
-            return HEALTHY
-        return FailureStatus(self._status.motor, float(self._r_hat[self._status.motor - 1]))
-
-    @property
-    def estimates(self) -> dict[int, float]:
-        """Latched motors (1..6) -> estimated remaining fraction r_hat of hover power."""
-        return {i + 1: float(self._r_hat[i]) for i in range(N_ROTORS) if self._latched[i]}
-
-    @property
-    def first_detection(self) -> DetectionEvent | None:
-        return next((e for e in self.events if e.kind == EVENT_LOST), None)
-
-    # ---- the StatusSource protocol ------------------------------------------------------
-    def update(self, t_s: float, u_cmd_prev: np.ndarray, telemetry) -> FailureStatus:
-        """One step: telemetry of the previous step and the command sent in it -> status.
-
-        ``telemetry`` None (none arrived) or malformed (wrong shapes, non-finite) is counted and
-        changes nothing; a step counter that does not follow the previous one restarts the speed
-        window (a difference across a gap would be meaningless).
-        """
-        self.counters.updates += 1
-        c = self.config
-        if not c.enabled:  # FD_EN = 0: healthy, and a later FD_EN = 1 starts from scratch
-            status = self._publish(HEALTHY)
-            if self._last_step is not None or np.any(self._latched):
-                self.reset()
-            return status
-        if telemetry is None:
-            self.counters.no_telemetry += 1
-            return self._status
-        try:
-            n = np.asarray(telemetry.rotor_speed_rad_s, dtype=float)
-            P = np.asarray(telemetry.power_W, dtype=float)
-            u = np.asarray(u_cmd_prev, dtype=float)
-            step = int(telemetry.step)
-        except (AttributeError, TypeError, ValueError):
-            self.counters.bad_telemetry += 1
-            return self._status
-        if (n.shape != (N_ROTORS,) or P.shape != (N_ROTORS,) or u.shape != (N_ROTORS,)
-                or not (np.all(np.isfinite(n)) and np.all(np.isfinite(P)) and np.all(np.isfinite(u)))):
-            self.counters.bad_telemetry += 1
-            return self._status
-        if self._last_step is not None and step != self._last_step + 1:
-            self.counters.step_gaps += 1
-            self._restart_speed_window()
-        self._last_step = step
-        self._step(float(t_s), step, n, P, u)
-        return self._status
-
-    # ---- core ----------------------------------------------------------------------------
-    def _restart_speed_window(self) -> None:
-        self._ring[:] = 0.0
-        self._ring_pos = 0
-        self._ring_count = 0
-        self._prev_n = None
-        self._prev_u_exp = None
-
-    def healthy_input(self, u_cmd: np.ndarray, n: np.ndarray) -> np.ndarray:
-        """u_exp (6,) rad/s^2: what a healthy ESC applies for commands u_cmd at speeds n (eq. 14, r = peak)."""
-        n_pos = np.maximum(n, 0.0)
-        power_lim = self._P_peak / (self._Ip * np.maximum(n_pos, 1e-9))
-        u_max = np.where(n_pos * self._Ip * self._u_cap <= self._P_peak, self._u_cap, power_lim)
-        return np.clip(u_cmd, 0.0, u_max)
-
-    def _step(self, t_s: float, step: int, n: np.ndarray, P: np.ndarray, u_cmd: np.ndarray) -> None:
-        c = self.config
-        dt = c.dt_s
-        n_pos = np.maximum(n, 0.0)
-        u_exp = self.healthy_input(u_cmd, n_pos)
-        deficit = (self._Ip * u_exp * n_pos - P) / self._Ph
-        r_meas = P / self._Ph
-        a = dt / (c.estimate_tau_ms * 1e-3)
-        self._r_f += a * (r_meas - self._r_f)
-        self._d_f += a * (deficit - self._d_f)
-
-        # Speed residual of eq. (12) over the window (telescoping sum).
-        W = self._ring.shape[0]
-        speed_def = np.zeros(N_ROTORS)
-        if self._prev_n is not None:
-            pred = np.maximum(self._prev_n + dt * (-self._K * self._prev_n**2 + self._prev_u_exp), 0.0)
-            inc = n_pos - pred
-            self._ring[self._ring_pos] = inc
-            self._ring_pos = (self._ring_pos + 1) % W
-            self._ring_count = min(self._ring_count + 1, W)
-            # Divided by the full window even while it fills (after a start or a gap): conservative,
-            # and the telescoped noise is the same, so no wait for the window to fill.
-            speed_def = -self._ring.sum(axis=0) / (W * dt)
-        self._prev_n = n_pos
-        self._prev_u_exp = u_exp
-
-        pwr_ev = deficit > c.power_tol
-        spd_ev = speed_def > c.speed_tol_rad_s2
-        gate = r_meas < c.max_fraction
-        suspect = (pwr_ev | spd_ev) & gate
-        free = ~self._latched
-        if np.any(free):
-            k = self.counters
-            k.max_power_deficit = max(k.max_power_deficit, float(np.max(deficit[free])))
-            k.max_speed_deficit_rad_s2 = max(k.max_speed_deficit_rad_s2, float(np.max(speed_def[free])))
-            fg = free & gate
-            if np.any(fg):
-                k.max_gated_power_deficit = max(k.max_gated_power_deficit, float(np.max(deficit[fg])))
-                k.max_gated_speed_deficit_rad_s2 = max(k.max_gated_speed_deficit_rad_s2,
-                                                       float(np.max(speed_def[fg])))
-        N = c.debounce_steps
-        changed = False
-        for i in range(N_ROTORS):
-            if self._latched[i]:
-                changed |= self._track(i, t_s, step, float(deficit[i]), float(self._d_f[i]), r_meas[i], N)
-                continue
-            if suspect[i]:
-                self._suspect[i] += 1
-                self._suspect_r_sum[i] += r_meas[i]
-                self._suspect_pwr[i] = bool(pwr_ev[i])
-            else:
-                self._suspect[i] = 0
-                self._suspect_r_sum[i] = 0.0
-            if self._suspect[i] >= N:
-                r = float(np.clip(self._suspect_r_sum[i] / self._suspect[i], 0.0, 1.0))
-                self._latched[i] = True
-                self._r_hat[i] = r
-                self._r_basis[i] = r
-                self._r_event[i] = r
-                self._r_f[i] = r  # the filter still remembers the healthy power: restart it at the estimate
-                self._raise[i] = 0
-                self._suspect[i] = 0
-                self._suspect_r_sum[i] = 0.0
-                self.counters.detections += 1
-                self.events.append(DetectionEvent(t_s, step, i + 1, EVENT_LOST, r,
-                                                  "power" if self._suspect_pwr[i] else "speed"))
-                changed = True
-        changed |= self._probe_clock(step)
-        if changed:
-            self._publish(self._choose())
-
-    def _probe_clock(self, step: int) -> bool:
-        """Probe pulses: FD_PROBE_MS long every FD_PROBE_S from the first latch on; True when it toggled."""
-        c = self.config
-        if not np.any(self._latched):
-            self._probe_step0 = None
-            active = False
-        else:
-            if self._probe_step0 is None:
-                self._probe_step0 = step
-            if c.probe <= 0.0:
-                active = False
-            elif c.probe_period_s <= 0.0:
-                active = True
-            else:
-                period = max(1, int(round(c.probe_period_s / c.dt_s)))
-                pulse = max(1, int(round(c.probe_ms * 1e-3 / c.dt_s)))
-                since = step - self._probe_step0
-                active = since >= period and since % period < pulse
-        toggled = active != self._probing
-        self._probing = active
-        return toggled
-
-    def _track(self, i: int, t_s: float, step: int, deficit: float, deficit_f: float, r_meas: float,
-               N: int) -> bool:
-        """Estimator of a latched motor; True when its published basis or latch changed.
-
-        A step counts as saturated when both the step's power deficit and its low-passed value
-        ``deficit_f`` exceed FD_EST_TOL: the sample alone would pick steps with negative noise when the
-        motor is asked just what it has (and bias the estimate low); the filter alone lags behind a
-        restore (and would make the estimate follow the power up instead of clearing).
-        """
-        c = self.config
-        if deficit_f > c.estimate_tol and deficit > c.estimate_tol:  # delivers less than asked: power is r P_h
-            self._r_hat[i] += (c.dt_s / (c.estimate_tau_ms * 1e-3)) * (r_meas - self._r_hat[i])
-            self._r_hat[i] = min(max(self._r_hat[i], 0.0), 1.0)
-            self._raise[i] = 0
-        elif self._r_f[i] > self._r_hat[i] + c.estimate_tol:  # delivered more than a failed motor could
-            self._raise[i] += 1
-        else:
-            self._raise[i] = 0
-        if self._raise[i] >= N:
-            # Proof of more power than believed (a motor at r delivers at most r P_h whatever it is asked):
-            # clear it. If it is still limited at a new level, the next saturation re-detects it there.
-            self._latched[i] = False
-            self._r_hat[i] = 1.0
-            self._r_basis[i] = 1.0
-            self._r_event[i] = 1.0
-            self._raise[i] = 0
-            self._suspect[i] = 0
-            self._suspect_r_sum[i] = 0.0
-            self._ring[:, i] = 0.0  # the window holds the failed period's deficit: forget it
-            self.counters.clears += 1
-            self.events.append(DetectionEvent(t_s, step, i + 1, EVENT_RESTORED, float(self._r_f[i])))
-            return True
-        if abs(self._r_hat[i] - self._r_event[i]) >= EVENT_ESTIMATE_STEP:
-            self._r_event[i] = self._r_hat[i]
-            self.events.append(DetectionEvent(t_s, step, i + 1, EVENT_ESTIMATE, float(self._r_hat[i])))
-        if abs(self._r_hat[i] - self._r_basis[i]) >= max(c.publish_step, 1e-12):
-            self._r_basis[i] = self._r_hat[i]
-            return True
-        return False
-
-    def _choose(self) -> FailureStatus:
-        if not np.any(self._latched):
-            return HEALTHY
-        idx = np.flatnonzero(self._latched)
-        i = int(idx[np.argmin(self._r_basis[idx])])
-        r_pub = min(1.0, max(0.0, float(self._r_basis[i]) + (self.config.probe if self._probing else 0.0)))
-        return FailureStatus(i + 1, r_pub)
-
-    def _publish(self, status: FailureStatus) -> FailureStatus:
-        if status != self._status:
-            self.counters.status_changes += 1
-            self._status = status
-        return self._status
+def reference_detector(airframe: Airframe, config: DetectorConfig | None = None) -> FaultDetector:
+    """The same FaultDetector with the numpy reference of the kernel (autopilot.detector_kernel): everything
+    around the kernel (pairing, validation, probe clock, events, publishing) is the one shared code."""
+    return FaultDetector(airframe, config, kernel=detector_step_reference)
 
 
 EQUIVALENCE_CONFIGS = (
@@ -622,7 +352,7 @@ EQUIVALENCE_CONFIGS = (
     DetectorConfig(probe_period_s=0.0),  # probes continuously
     DetectorConfig(probe=0.0, publish_step=0.0, debounce_ms=1, speed_window_ms=2, estimate_tau_ms=1.0),
     DetectorConfig(speed_window_ms=100, debounce_ms=20, estimate_tau_ms=50.0, power_tol=0.02, speed_tol_rad_s2=5.0),
-    DetectorConfig(dt_s=2e-3, speed_window_ms=10, probe_period_s=0.1, max_fraction=1.0),  # another loop rate
+    DetectorConfig(speed_window_ms=10, probe_period_s=0.1, max_fraction=1.0),
 )
 
 
@@ -646,7 +376,7 @@ def random_session(af, rng: np.random.Generator, steps: int):
     obey = rng.random() < 0.6
     step = int(rng.choice([0, 1000, 2**70]))
     bias = np.zeros(6)
-    u_prev, tel = np.full(6, uh), None
+    u_prev, tel = np.full(6, uh), EscTelemetry(step, n.copy(), np.full(6, Ph), np.zeros(6, dtype=int))
     status_ref = [HEALTHY]  # the caller writes the published status here
     for k in range(steps):
         yield ("update", k * DT, u_prev, tel)
@@ -680,13 +410,13 @@ def random_session(af, rng: np.random.Generator, steps: int):
             i = st.motor - 1
             u[i] = min(u[i], st.power_fraction * Ph / (Ip * max(n[i], 1e-3)))
         ua = esc_apply(u, n, p_avail, p)
-        n_meas = n + speed_noise * rng.standard_normal(6)
         power = Ip * ua * n + power_noise * rng.standard_normal(6)
         n = np.maximum(n + DT * (-K * n**2 + ua), 0.0)
+        n_meas = n + speed_noise * rng.standard_normal(6)  # the report of the next step: speeds now
         # ---- the link
         step += 1
         f = rng.random()
-        tel = EscTelemetry(step, n_meas, power, ua, np.zeros(6, dtype=int))
+        tel = EscTelemetry(step, n_meas, power, np.zeros(6, dtype=int))
         u_prev = u
         if f < 0.003:
             tel = None
@@ -733,7 +463,7 @@ def assert_same_outputs(det, ref, what, events_from=0):
 def test_compiled_core_gives_exactly_the_numpy_reference_outputs_on_random_telemetry(airframe, seed):
     rng = np.random.default_rng(seed)
     cfg = EQUIVALENCE_CONFIGS[seed % len(EQUIVALENCE_CONFIGS)]
-    det, ref = FaultDetector(airframe, cfg), NumpyReferenceDetector(airframe, cfg)
+    det, ref = FaultDetector(airframe, cfg), reference_detector(airframe, cfg)
     for k, item in enumerate(random_session(airframe, rng, 3000)):
         if item[0] == "update":
             _, t_s, u_prev, tel = item
@@ -756,7 +486,7 @@ def test_the_random_sessions_cover_every_event_kind_and_channel(airframe):
     residuals (otherwise equality would prove little)."""
     seen = set()
     for seed in range(6):
-        ref = NumpyReferenceDetector(airframe, EQUIVALENCE_CONFIGS[seed % len(EQUIVALENCE_CONFIGS)])
+        ref = reference_detector(airframe, EQUIVALENCE_CONFIGS[seed % len(EQUIVALENCE_CONFIGS)])
         for item in random_session(airframe, np.random.default_rng(seed), 3000):
             if item[0] == "update":
                 ref.update(*item[1:])
@@ -770,26 +500,32 @@ def test_the_random_sessions_cover_every_event_kind_and_channel(airframe):
     assert {(EVENT_LOST, "power"), (EVENT_LOST, "speed"), (EVENT_ESTIMATE, ""), (EVENT_RESTORED, "")} <= seen
 
 
-def test_healthy_input_is_the_healthy_escs_clip(airframe):
-    """Eq. (14) at the peak power: the detector expects exactly what the plant's ESC applies to a healthy motor,
-    over speeds from rest through the torque-capped region to above hover and commands beyond both limits."""
+def test_a_healthy_motor_driven_beyond_every_limit_has_exactly_zero_power_deficit(airframe):
+    """Eq. (14) is one function (evtol.dynamics.motor_input_limit): the detector expects exactly what the
+    plant's ESC applies to a healthy motor, from rest through the torque-capped region to above hover and
+    for commands beyond both limits, so the power residual of a healthy motor is exactly 0, not small."""
     rng = np.random.default_rng(3)
-    det, p = FaultDetector(airframe), pack_params(airframe)
+    p = pack_params(airframe)
+    Ip = airframe.rotor_spin_kg_m2
     p_peak = np.full(6, airframe.peak_power_ratio * airframe.hover_power_W)
-    for _ in range(200):
-        n = rng.uniform(-5.0, 160.0, 6)
-        u = rng.uniform(-100.0, 600.0, 6)
-        expected = esc_apply(u, np.maximum(n, 0.0), p_peak, p)
-        np.testing.assert_allclose(det.healthy_input(u, n), expected, rtol=1e-15, atol=0.0)
+    for kernel in (detector_step, detector_step_reference):
+        det = FaultDetector(airframe, DetectorConfig(max_fraction=1.0), kernel=kernel)
+        n = rng.uniform(0.0, 160.0, 6)
+        det.update(0.0, np.zeros(6), EscTelemetry(0, n, np.zeros(6), np.zeros(6, dtype=int)))
+        for k in range(1, 200):
+            u = rng.uniform(-100.0, 600.0, 6)
+            power = Ip * esc_apply(u, n, p_peak, p) * n
+            n = rng.uniform(0.0, 160.0, 6)
+            det.update(k * DT, u, EscTelemetry(k, n, power, np.zeros(6, dtype=int)))
+        # (The speed residual sees these random speed jumps; only the power residual is under test.)
+        assert det.counters.max_power_deficit == 0.0 and det.counters.updates == 200
 
 
 def test_odd_input_arrays_never_recompile_the_kernel_mid_flight(airframe):
     """The kernel is compiled once, at import, for any float64 vector: read-only, strided, float32 and
     integer inputs (made float64 by the validation) match it, never a multi-second compile inside a 1 ms step."""
-    from autopilot.detector import _detector_step
-
     det = FaultDetector(airframe)
-    ref = NumpyReferenceDetector(airframe)
+    ref = reference_detector(airframe)
     n = np.full(6, airframe.hover_speed_rad_s)
     power = np.full(6, 0.5 * airframe.hover_power_W)  # a loss on every motor: it latches
     frozen = power.copy()
@@ -798,8 +534,8 @@ def test_odd_input_arrays_never_recompile_the_kernel_mid_flight(airframe):
     inputs = [(np.stack([n, n], axis=1)[:, 1], power, u), (n, frozen, np.asarray(u)), (n.astype(np.float32), power, u)]
     for k in range(30):
         nk, pk, uk = inputs[k % 3]
-        tel = EscTelemetry(k + 1, nk, pk, np.zeros(6), np.zeros(6, dtype=int))
+        tel = EscTelemetry(k + 1, nk, pk, np.zeros(6, dtype=int))
         assert det.update(k * DT, uk, tel) == ref.update(k * DT, uk, tel)
     assert_same_outputs(det, ref, "odd inputs")
     assert det.status.motor == 1 and det.counters.bad_telemetry == 0
-    assert len(_detector_step.signatures) == 1
+    assert len(detector_step.signatures) == 1

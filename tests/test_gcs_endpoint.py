@@ -27,7 +27,8 @@ from autopilot.gcs import (
     _statustext_chunks,
     ned_to_global,
 )
-from autopilot.params import default_store, to_float32
+from autopilot.params import to_float32
+from autopilot.tunables import default_store
 from autopilot.vehicle_api import (
     CommandOutcome,
     DetectedFailure,

@@ -191,7 +191,7 @@ class ClimbingVehicle:
 def endpoint_rig(speed: float = 4.0):
     """GcsEndpoint + ClimbingVehicle polled by a thread at ``speed`` x real time; yields (port, vehicle)."""
     from autopilot.gcs import GcsConfig, GcsEndpoint, LinkConfig
-    from autopilot.params import default_store
+    from autopilot.tunables import default_store
 
     (port,) = free_ports(1, socket.SOCK_DGRAM)
     vehicle = ClimbingVehicle()

@@ -8,7 +8,10 @@ from pathlib import Path
 import pytest
 
 from autopilot import params as params_mod
-from autopilot.params import DEFAULT_PARAMS, ParamDef, ParamStore, default_store, to_float32
+from autopilot.params import ParamDef, ParamStore, to_float32
+from autopilot.tunables import all_param_defs, default_store
+
+DEFAULT_PARAMS = all_param_defs()
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -166,16 +169,16 @@ def test_store_rejects_duplicate_names_and_defaults_violating_a_cross_check() ->
 
 
 def test_extra_definitions_append_after_the_defaults() -> None:
-    fd = ParamDef("FD_LATENCY_MS", "float", 50.0, 1.0, 1000.0, "ms", "detector window", "FD")
-    s = default_store(extra=[fd])
-    assert s.index("FD_LATENCY_MS") == len(DEFAULT_PARAMS) and s.get("FD_LATENCY_MS") == 50.0
+    fd = ParamDef("XX_LATENCY_MS", "float", 50.0, 1.0, 1000.0, "ms", "a user's parameter", "XX")
+    s = ParamStore((*DEFAULT_PARAMS, fd))
+    assert s.index("XX_LATENCY_MS") == len(DEFAULT_PARAMS) and s.get("XX_LATENCY_MS") == 50.0
 
 
 def test_markdown_lists_every_parameter() -> None:
     text = params_mod.markdown_table()
     for d in DEFAULT_PARAMS:
         assert f"`{d.name}`" in text
-    assert "Cross-parameter checks: MPC_NC" in text
+    assert "Cross-parameter checks: MPC_NC" in text and "FD_" in text
 
 
 def test_docs_parameters_md_is_the_generated_table() -> None:
