@@ -143,8 +143,9 @@ def run_closed_loop(
     wall0 = perf()
     step = core.step
     for k in range(K + 1):
-        x = pl.design_state()
+        x_true = pl.design_state()
         esc = pl.telemetry()
+        x = x_true.copy()
         x[X_ROTOR] = esc.rotor_speed_rad_s  # measured as the ESCs report them (the same values without noise)
         t0 = perf()
         out = step(k * dt, x, esc)
@@ -154,7 +155,7 @@ def run_closed_loop(
         ctrl: ControlOutput | None = out.control
         if ctrl is not None and (ctrl.solved or ctrl.qp_status not in ("plan",)):
             solve_s.append(t1 - t0)
-        X[k] = x
+        X[k] = x_true
         U[k] = out.u
         UMT[k] = pl.input_limit()
         if ctrl is not None:

@@ -1,9 +1,10 @@
 """python -m sitl.plant — the plant process: nonlinear six-rotor aircraft, ESCs, failures, links.
 
 Links (loopback only):
-  MAVLink 2 HIL, TCP server 127.0.0.1:4560 (PX4's simulator convention): sends HIL_SENSOR and
-  ODOMETRY every step with time_usec = simulated time; receives MAV_CMD_INJECT_FAILURE (relayed by
-  the autopilot) and answers COMMAND_ACK.
+  MAVLink 2 HIL, TCP server 127.0.0.1:4560 (PX4's simulator convention): sends ODOMETRY every step with
+  time_usec = simulated time (the state the autopilot flies on), and HIL_SENSOR (accelerometer, gyro,
+  barometer) only to a client that asks for it with MAV_CMD_SET_MESSAGE_INTERVAL (our autopilot does not
+  read it); receives MAV_CMD_INJECT_FAILURE (relayed by the autopilot) and answers COMMAND_ACK.
   CAN motor bus, hub on 127.0.0.1:4561 (python-can interface ``evtol_tcp``): six ESC nodes receive
   ESCi_Command (u, step) and send ESCi_Status (speed, power, flags, step) every step and
   ESCi_Electrical every 100 steps. Frames are defined in evtol/wire/motor_bus.dbc.
@@ -39,6 +40,7 @@ import numpy as np
 
 from evtol.airframe import AirframeError, load_airframe
 from evtol.cli import CliError, Parser, add_busy_poll_option, run_cli
+from evtol.messages import N_ROTORS, STEP_S, STEP_US
 from evtol.wire import hil
 from evtol.wire.busy_poll import PLANT_DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
 from evtol.wire.busy_poll import BusyPoll
@@ -50,7 +52,6 @@ from sitl.esc import FailureError, MotorFailure
 from sitl.plant_core import NonlinearPlant, PlantConfig
 from sitl.scenario import ScenarioError, load_scenario
 
-DT_S = 1e-3
 ELECTRICAL_EVERY = 100
 BUS_VOLTAGE_V = 800.0
 HEARTBEAT_EVERY = 1000
@@ -113,6 +114,7 @@ class PlantProcess:
         self._pending: dict[int, dict[int, float]] = {}
         self._rec: dict[str, list] = {"t_s": [], "x": [], "u": [], "u_max": [], "power_pct": []}
         self._ph = self.af.hover_power_W
+        self._hil_sensor_every = 0  # HIL_SENSOR every this many steps (0: not requested)
 
     # ---- logging -------------------------------------------------------------------------------
     def log(self, text: str) -> None:
@@ -143,6 +145,7 @@ class PlantProcess:
             self.link.close()
         self.link = None
         self.tracker.reset()
+        self._hil_sensor_every = 0  # a new HIL client asks again
 
     def _poll_commands(self) -> list:
         """Frames already waiting for the local ESC nodes, without blocking (one busy-poll probe)."""
@@ -167,12 +170,25 @@ class PlantProcess:
     def _command(self, m) -> None:
         if m.target_system not in (0, hil.PLANT_SYSID) or m.target_component not in (0, hil.PLANT_COMPID):
             return
-        if m.command != mavlink.MAV_CMD_INJECT_FAILURE:
-            result = mavlink.MAV_RESULT_UNSUPPORTED
-        else:
+        if m.command == mavlink.MAV_CMD_INJECT_FAILURE:
             result = self._inject(m.param1, m.param2, m.param3, m.param4)
+        elif m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self._set_interval(m.param1, m.param2)
+        else:
+            result = mavlink.MAV_RESULT_UNSUPPORTED
         ack = mavlink.MAVLink_command_ack_message(m.command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
         self.link.send(ack)
+
+    def _set_interval(self, msg_id: float, interval_us: float) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for HIL_SENSOR (the one optional message): interval in us, rounded to
+        whole steps (0 = every step, -1 = off); anything else is UNSUPPORTED, a bad interval DENIED."""
+        if not (math.isfinite(msg_id) and int(msg_id) == mavlink.MAVLINK_MSG_ID_HIL_SENSOR):
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        if not math.isfinite(interval_us) or not (interval_us == -1 or 0 <= interval_us <= 60e6):
+            return mavlink.MAV_RESULT_DENIED
+        self._hil_sensor_every = 0 if interval_us == -1 else max(1, int(round(interval_us / STEP_US)))
+        self.log("HIL_SENSOR " + ("off" if interval_us == -1 else f"every {self._hil_sensor_every} step(s)"))
+        return mavlink.MAV_RESULT_ACCEPTED
 
     def _inject(self, unit: float, ftype: float, instance: float, power: float) -> int:
         if not (math.isfinite(unit) and int(unit) == mavlink.FAILURE_UNIT_SYSTEM_MOTOR):
@@ -201,28 +217,29 @@ class PlantProcess:
 
     # ---- one step -------------------------------------------------------------------------------
     def publish(self) -> None:
-        """ESC telemetry, then the HIL sensor messages, for the current step k."""
+        """ESC telemetry, then the HIL messages, for the current step k.
+
+        The ESC statuses carry the plant core's report of the step (``NonlinearPlant.telemetry``: speeds now,
+        power and flags of the step just taken, noise drawn once), the same report the in-process harness
+        gives the flight core."""
         pl = self.plant
         k = pl.k
         s = pl.s
         telem = pl.telemetry()
-        sf_B = pl.specific_force_B()
-        t_us = int(round(k * pl.config.dt_s * 1e6))
-        sensor, odom = hil.sensor_messages(t_us, s, sf_B)
-        msgs = [sensor, odom]
+        t_us = k * STEP_US
+        msgs = [hil.odometry_message(t_us, s)]
+        if self._hil_sensor_every and k % self._hil_sensor_every == 0:
+            msgs.append(hil.hil_sensor_message(t_us, s, pl.specific_force_B()))
         if k % HEARTBEAT_EVERY == 0:
             msgs.append(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GENERIC, mavlink.MAV_AUTOPILOT_INVALID,
                                                           0, 0, mavlink.MAV_STATE_ACTIVE, 3))
-        n_now = s[13:19]
-        noise = pl.config.esc_speed_noise_rad_s
-        if noise > 0:
-            n_now = n_now + pl.rng.normal(0.0, noise, 6)
         enc = self.codec.encode
         power = telem.power_W.tolist()
-        frames = [enc(EscStatus(i, n_i, p_i, f_i, k))
-                  for i, n_i, p_i, f_i in zip(range(1, 7), n_now.tolist(), power, telem.flags.tolist(), strict=True)]
+        frames = [enc(EscStatus(i, n_i, p_i, f_i, k)) for i, n_i, p_i, f_i in
+                  zip(range(1, N_ROTORS + 1), telem.rotor_speed_rad_s.tolist(), power, telem.flags.tolist(),
+                      strict=True)]
         if k % ELECTRICAL_EVERY == 0:
-            for i in range(6):
+            for i in range(N_ROTORS):
                 p_w = power[i]
                 frames.append(enc(EscElectrical(
                     i + 1, BUS_VOLTAGE_V, p_w / BUS_VOLTAGE_V, 25.0 + 15.0 * max(p_w, 0.0) / self._ph, k)))
@@ -298,7 +315,7 @@ class PlantProcess:
     # ---- runs -----------------------------------------------------------------------------------
     def run(self) -> int:
         o = self.opts
-        n_steps = math.inf if math.isinf(o.duration_s) else int(round(o.duration_s / DT_S))
+        n_steps = math.inf if math.isinf(o.duration_s) else int(round(o.duration_s / STEP_S))
         if not self.wait_for_autopilot(o.connect_timeout_s):
             raise CliError(f"no autopilot connected within {o.connect_timeout_s:g} s")
         wall0 = time.perf_counter()
@@ -317,7 +334,7 @@ class PlantProcess:
                 if u is None:
                     continue  # link lost; republish this step after the reconnect
             else:
-                deadline = wall0 + (self.plant.t_s - sim0 + DT_S) / o.speed_factor
+                deadline = wall0 + (self.plant.t_s - sim0 + STEP_S) / o.speed_factor
                 u = self.collect(deadline)
                 if u is None:
                     self.counters.deadline_misses += 1
@@ -379,7 +396,7 @@ class PlantProcess:
         K = len(r["t_s"])
         nan = np.full((K, 4), np.nan)
         res = RunResult(
-            case=self.case_name, controller="autopilot process", plant="nonlinear", dt_s=DT_S,
+            case=self.case_name, controller="autopilot process", plant="nonlinear", dt_s=STEP_S,
             t_s=np.asarray(r["t_s"]), x=np.asarray(r["x"]), u=np.asarray(r["u"]), u_max_true=np.asarray(r["u_max"]),
             u_max_ctrl=np.asarray(r["u_max"]), power_pct=np.asarray(r["power_pct"]), rho=np.full(K, np.nan),
             ref=nan, solve_s=np.array([]), step_s=np.array([]), wall_s=0.0, qp_failures=-1, fallback_steps=-1,

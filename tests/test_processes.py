@@ -47,10 +47,11 @@ def test_case3_over_the_links_recovers_and_matches_the_in_process_run(tmp_path):
     m = json.loads(metrics_path.read_text())
     assert m["recovered"]
     assert m["link"]["commands_lost"] == 0 and m["link"]["commands_late"] == 0
-    # Same detector, same controller in process: the links change nothing but float32/CAN rounding.
+    # Same detector, same controller in process: the links change nothing but float32/CAN rounding
+    # (measured: 2.5e-5 relative in every channel).
     _, det = run_case("case3", detector=True)
     for ch in CHANNELS:
-        assert m["rmse"][ch] == pytest.approx(det["rmse"][ch], rel=0.02), ch
+        assert m["rmse"][ch] == pytest.approx(det["rmse"][ch], rel=1e-4), ch
     # Against the paper's known-failure assumption (python -m sitl.run --case case3): the main channels
     # and the sum within 2%; vx and roll rate are ~1e-3 of the sum and carry the detection transient.
     _, known = run_case("case3")
@@ -131,6 +132,19 @@ def test_two_lockstep_runs_with_the_same_seed_are_bit_identical(tmp_path):
     for key in ("t_s", "x", "u", "u_max", "power_pct"):
         assert a[key].shape == b[key].shape and a[key].shape[0] == 600
         assert np.array_equal(a[key], b[key]), key
+    # The noise is drawn once per step, in the plant core's ESC report, which both transports carry: the
+    # in-process run with the same seed follows the same trajectory (within the links' float32 rounding).
+    from autopilot.detector import FaultDetector
+    from evtol.airframe import load_airframe
+    from sitl.harness import run_closed_loop
+    from sitl.run import build_controller
+
+    af = load_airframe()
+    res = run_closed_loop(load_scenario("case3"), build_controller(af, "ampc", "paper"), af, duration_s=0.599,
+                          status_source=FaultDetector(af),
+                          plant_config={"seed": 7, "esc_speed_noise_rad_s": 0.05, "esc_power_noise_W": 200.0})
+    np.testing.assert_allclose(res.x[:, 12:18], a["x"][:, 12:18], rtol=0, atol=1e-4)  # rotor speeds, rad/s
+    np.testing.assert_allclose(res.u, a["u"], rtol=0, atol=2e-2)  # commands, rad/s^2 (of ~88; measured 9e-3)
 
 
 def test_losing_the_plant_puts_the_autopilot_in_failsafe_and_it_reconnects(tmp_path):

@@ -217,23 +217,34 @@ def pressure_hpa(altitude_m: float) -> float:
     return SEA_LEVEL_HPA * (1.0 - 2.25577e-5 * altitude_m) ** 5.25588
 
 
-def sensor_messages(step_time_usec: int, s: np.ndarray, specific_force_B: np.ndarray,
-                    home_alt_m: float = 0.0) -> tuple:
-    """HIL_SENSOR and ODOMETRY for plant state s (19,) and the body specific force (3,) m/s^2."""
+def odometry_message(step_time_usec: int, s: np.ndarray):
+    """ODOMETRY for plant state s (19,): NED position, q_NB, FRD body velocity and rates (the autopilot's state)."""
     p, v, q, w = s[0:3], s[3:6], s[6:10], s[10:13]
-    alt = home_alt_m - float(p[2])
-    sensor = mavlink.MAVLink_hil_sensor_message(
-        step_time_usec, float(specific_force_B[0]), float(specific_force_B[1]), float(specific_force_B[2]),
-        float(w[0]), float(w[1]), float(w[2]), 0.21, 0.0, 0.43, pressure_hpa(alt), 0.0, alt, 15.0,
-        0x1FFF, 0,
-    )
-    odom = mavlink.MAVLink_odometry_message(
+    return mavlink.MAVLink_odometry_message(
         step_time_usec, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
         float(p[0]), float(p[1]), float(p[2]), [float(q[0]), float(q[1]), float(q[2]), float(q[3])],
         float(v[0]), float(v[1]), float(v[2]), float(w[0]), float(w[1]), float(w[2]),
         _NAN_COV, _NAN_COV, 0, mavlink.MAV_ESTIMATOR_TYPE_MOCAP, 100,
     )
-    return sensor, odom
+
+
+def hil_sensor_message(step_time_usec: int, s: np.ndarray, specific_force_B: np.ndarray, home_alt_m: float = 0.0):
+    """HIL_SENSOR for plant state s (19,) and the body specific force (3,) m/s^2 (accelerometer, gyro, a constant
+    magnetic field, ISA pressure)."""
+    w = s[10:13]
+    alt = home_alt_m - float(s[2])
+    return mavlink.MAVLink_hil_sensor_message(
+        step_time_usec, float(specific_force_B[0]), float(specific_force_B[1]), float(specific_force_B[2]),
+        float(w[0]), float(w[1]), float(w[2]), 0.21, 0.0, 0.43, pressure_hpa(alt), 0.0, alt, 15.0,
+        0x1FFF, 0,
+    )
+
+
+def sensor_messages(step_time_usec: int, s: np.ndarray, specific_force_B: np.ndarray,
+                    home_alt_m: float = 0.0) -> tuple:
+    """HIL_SENSOR and ODOMETRY for plant state s (19,) and the body specific force (3,) m/s^2."""
+    return (hil_sensor_message(step_time_usec, s, specific_force_B, home_alt_m),
+            odometry_message(step_time_usec, s))
 
 
 def plant_state_from_odometry(odom, rotor_speed_rad_s: np.ndarray) -> np.ndarray:
