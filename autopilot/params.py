@@ -13,8 +13,7 @@ What this module is
   ``tunable_defs(Config, group)`` makes its ParamDefs, ``config_from_values(Config, values)`` the config,
   ``config_values(config)`` reads back the values a config carries, ``check_tunables`` validates ranges.
   ``autopilot.tunables`` collects every group in wire order and builds the store (``default_store``).
-- ``ENDPOINT_PARAMS``: the ground-station endpoint's own parameters (failure-injection gate, home
-  position, telemetry rates). ``DEFAULT_CHECKS``: the store's default cross-parameter rule (MPC_NC <= MPC_N).
+- ``DEFAULT_CHECKS``: the store's default cross-parameter rule (MPC_NC <= MPC_N).
 
 Values are held as the float32 the MAVLink wire carries (PARAM_VALUE.param_value is a float32), so a
 value read over MAVLink and written back is exactly a no-op and the controller uses exactly what a
@@ -50,7 +49,6 @@ __all__ = [
     "SetResult",
     "ParamStore",
     "CrossCheck",
-    "ENDPOINT_PARAMS",
     "DEFAULT_CHECKS",
     "check_control_horizon",
     "to_float32",
@@ -408,44 +406,6 @@ def check_tunables(config: Any, error: type[Exception] = ValueError) -> None:
 
 
 # ---------------------------------------------------------------------------- definitions
-def _f(name: str, default: float, lo: float, hi: float, unit: str, description: str, group: str) -> ParamDef:
-    return ParamDef(name, "float", default, lo, hi, unit, description, group)
-
-
-def _i(name: str, default: int, lo: int, hi: int, unit: str, description: str, group: str) -> ParamDef:
-    return ParamDef(name, "int", default, lo, hi, unit, description, group)
-
-
-_Q_MAX = 1e12
-_RATE_MAX_HZ = 1000.0  # the autopilot loop runs at 1 kHz; a faster stream is not possible
-
-#: The ground-station endpoint's parameters (read by the endpoint and the vehicle view at every use): the
-#: failure-injection gate, the home position, the telemetry rates. Every other parameter is declared beside
-#: its configuration (``tunable``) and collected by ``autopilot.tunables``.
-ENDPOINT_PARAMS: tuple[ParamDef, ...] = (
-    # --- System
-    _i("SYS_FAILURE_EN", 0, 0, 1, "bool",
-       "Failure-injection gate as in PX4: MAV_CMD_INJECT_FAILURE is DENIED while 0", "SYS"),
-    _f("SYS_FAIL_PWR", 0.33, 0.0, 1.0, "",
-       "Remaining power fraction for an INJECT_FAILURE of type WRONG that carries no param4 (e.g. MAVSDK)", "SYS"),
-    # --- Home position (PX4 SITL's default home)
-    _f("HOME_LAT_DEG", 47.397742, -90.0, 90.0, "deg", "Home latitude (WGS84) for GLOBAL_POSITION_INT/HOME_POSITION",
-       "HOME"),
-    _f("HOME_LON_DEG", 8.545594, -180.0, 180.0, "deg",
-       "Home longitude (WGS84) for GLOBAL_POSITION_INT/HOME_POSITION", "HOME"),
-    _f("HOME_ALT_M", 488.0, -500.0, 9000.0, "m", "Home altitude above mean sea level", "HOME"),
-    # --- Telemetry rates on each GCS link (0 disables; SET_MESSAGE_INTERVAL overrides per link)
-    _f("GCS_RATE_STATUS", 2.0, 0.0, _RATE_MAX_HZ, "Hz", "SYS_STATUS and EXTENDED_SYS_STATE rate", "GCS"),
-    _f("GCS_RATE_ATT", 50.0, 0.0, _RATE_MAX_HZ, "Hz", "ATTITUDE and ATTITUDE_QUATERNION rate", "GCS"),
-    _f("GCS_RATE_POS", 50.0, 0.0, _RATE_MAX_HZ, "Hz", "LOCAL_POSITION_NED and GLOBAL_POSITION_INT rate", "GCS"),
-    _f("GCS_RATE_HUD", 4.0, 0.0, _RATE_MAX_HZ, "Hz", "VFR_HUD rate", "GCS"),
-    _f("GCS_RATE_ESC", 50.0, 0.0, _RATE_MAX_HZ, "Hz",
-       "Per-motor telemetry rate: ESC_TELEMETRY_1_TO_4/5_TO_8 and NAMED_VALUE_FLOAT/INT motor values", "GCS"),
-    _f("GCS_RATE_HOME", 0.5, 0.0, _RATE_MAX_HZ, "Hz", "HOME_POSITION rate", "GCS"),
-)
-
-
-# ---------------------------------------------------------------------------- docs
 def _fmt(d: ParamDef, v: float) -> str:
     return str(int(v)) if d.is_int else f"{v:g}"
 

@@ -27,8 +27,8 @@ from autopilot.config import MPC_PARAM_DEFS
 from autopilot.control import ControllerContext, make_controller
 from autopilot.core import FlightCore
 from autopilot.detector import DetectorConfig, FaultDetector
+from autopilot.gcs.parameters import ENDPOINT_PARAMS
 from autopilot.params import (
-    ENDPOINT_PARAMS,
     CrossCheck,
     ParamDef,
     ParamStore,

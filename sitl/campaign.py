@@ -99,7 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--powers", type=_floats(0.0, 1.0), default=[0.33], help="remaining power fractions")
     ap.add_argument("--pitch-rates", type=_floats(-60.0, 60.0), default=[-2.9], help="initial pitch rates, deg/s")
     ap.add_argument("--roll-rates", type=_floats(-60.0, 60.0), default=[0.0], help="initial roll rates, deg/s")
-    ap.add_argument("--controllers", default="ampc", help="ampc, mpc or ampc,mpc")
+    ap.add_argument("--controllers", default="ampc",
+                    help="comma-separated controllers: ampc, mpc, lqr, or your own package.module:Class / "
+                         "path/to/file.py:Class (e.g. ampc,mpc,lqr)")
     ap.add_argument("--preset", default="paper")
     ap.add_argument("--healthy", action="store_true", help="add a healthy run per gust")
     ap.add_argument("--detector", action="store_true", help="failure status from the fault detector")
@@ -113,8 +115,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     ctrls = [c.strip() for c in args.controllers.split(",")]
-    if any(c not in ("ampc", "mpc") for c in ctrls):
-        raise CliError(f"unknown controller in {args.controllers!r}; valid: ampc, mpc")
+    from autopilot.control import ControllerSpecError, check_controller_spec
+
+    for c in ctrls:
+        try:
+            check_controller_spec(c)
+        except ControllerSpecError as exc:
+            raise CliError(str(exc)) from None
     if not (math.isfinite(args.duration) and 0 < args.duration <= 600):
         raise CliError("--duration must be in (0, 600] s")
     if args.jobs < 1:

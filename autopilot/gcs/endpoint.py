@@ -68,7 +68,7 @@ class GcsEndpoint:
         self._cfg = config or GcsConfig()
         missing = [n for n in _REQUIRED_PARAMS if n not in params]
         if missing:
-            raise KeyError(f"GcsEndpoint needs parameters {missing} (use autopilot.params.DEFAULT_PARAMS)")
+            raise KeyError(f"GcsEndpoint needs parameters {missing} (use autopilot.tunables.default_store())")
         self._vehicle = vehicle
         self._params = params
         self._stats = GcsStats()
