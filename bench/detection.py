@@ -31,8 +31,11 @@ import time
 import numpy as np
 
 from autopilot.controller import HoverController
+from autopilot.core import FlightCore
 from autopilot.detector import EVENT_LOST, DetectorConfig, FaultDetector
 from evtol.airframe import load_airframe
+from evtol.frames import X_ROTOR
+from evtol.messages import STEP_S
 from sitl.esc import MotorFailure
 from sitl.harness import make_plant, metrics, run_closed_loop
 from sitl.run import build_controller
@@ -141,25 +144,27 @@ def compare_known(b: Bench, sc: Scenario) -> dict:
 
 
 def scripted(b: Bench, failures, duration_s: float, restore: tuple[float, int] | None = None) -> dict:
-    """A closed loop like sitl.harness.run_closed_loop, plus a restore of a motor (plant.restore) mid-run."""
+    """A closed loop like sitl.harness.run_closed_loop (plant core -> FlightCore with the detector as its status
+    source -> plant), plus a restore of a motor (plant.restore) mid-run."""
     sc = Scenario("scripted", "", duration_s, tuple(failures))
     pl = make_plant(sc, b.af)
-    ctl, det = b.controller(), FaultDetector(b.af)
-    u_prev, tel = np.full(6, b.af.hover_input_rad_s2), None
-    K = int(round(duration_s / pl.config.dt_s))
-    k_restore = None if restore is None else int(round(restore[0] / pl.config.dt_s))
+    det = FaultDetector(b.af)
+    core = FlightCore(b.af, b.controller(), det)
+    K = int(round(duration_s / STEP_S))
+    k_restore = None if restore is None else int(round(restore[0] / STEP_S))
     alt0 = pl.design_state()[11]
     alt_min = alt0
     for k in range(K + 1):
         if k == k_restore:
             pl.restore(restore[1])
-        status = det.update(k * pl.config.dt_s, u_prev, tel)
+        esc = pl.telemetry()
         x = pl.design_state()
         alt_min = min(alt_min, x[11])
-        out = ctl.update(x, status)
+        x_meas = x.copy()
+        x_meas[X_ROTOR] = esc.rotor_speed_rad_s  # measured as the ESCs report them (as the harness does)
+        out = core.step(k * STEP_S, x_meas, esc)
         if k < K:
             pl.step(out.u)
-            u_prev, tel = out.u, pl.telemetry()
     x = pl.design_state()
     restored = [e for e in det.events if e.kind == "restored"]
     return {"failures": [dataclasses.asdict(f) for f in failures],
@@ -175,11 +180,23 @@ def scripted(b: Bench, failures, duration_s: float, restore: tuple[float, int] |
 
 
 class _Recorder:
-    """A status source that records what the detector is given (time, previous command, telemetry)."""
+    """A status source (``autopilot.core.StatusSource``) that records what the detector is given (time,
+    previous command, this step's ESC report) and passes it on."""
 
     def __init__(self, det: FaultDetector) -> None:
         self.det = det
         self.inputs: list = []
+
+    @property
+    def last_events(self) -> tuple:
+        return self.det.last_events
+
+    @property
+    def estimate(self):
+        return self.det.estimate
+
+    def reset(self) -> None:
+        self.det.reset()
 
     def update(self, t_s, u_cmd_prev, telemetry):
         self.inputs.append((t_s, np.array(u_cmd_prev, dtype=float), telemetry))
@@ -187,7 +204,8 @@ class _Recorder:
 
 
 def _replay_us(af, inputs: list, repeats: int) -> tuple[dict, list]:
-    """Per-update wall time (us) of fresh detectors fed ``inputs``; the first call of the process is apart."""
+    """Per-update wall time (us) of fresh detectors fed ``inputs``; the first call that runs the detector's step
+    (the first report that pairs with a previous one: a compile would show there) is apart."""
     perf = time.perf_counter_ns
     samples: list[int] = []
     first_call_ms = None
@@ -195,15 +213,22 @@ def _replay_us(af, inputs: list, repeats: int) -> tuple[dict, list]:
     for r in range(repeats):
         det = FaultDetector(af)
         out = []
+        c = det.counters
         for t_s, u, tel in inputs:
-            t0 = perf()
-            s = det.update(t_s, u, tel)
-            dt = perf() - t0
-            out.append(s)
-            if r == 0 and first_call_ms is None and tel is not None:
-                first_call_ms = dt * 1e-6  # the process's first update with telemetry (a compile would show here)
+            if r == 0 and first_call_ms is None:
+                unpaired = c.unpaired + c.no_telemetry + c.bad_telemetry
+                t0 = perf()
+                s = det.update(t_s, u, tel)
+                dt = perf() - t0
+                if c.unpaired + c.no_telemetry + c.bad_telemetry == unpaired:  # paired: the step ran
+                    first_call_ms = dt * 1e-6
+                else:
+                    samples.append(dt)
             else:
-                samples.append(dt)
+                t0 = perf()
+                s = det.update(t_s, u, tel)
+                samples.append(perf() - t0)
+            out.append(s)
         statuses = out
     us = np.asarray(samples, dtype=float) * 1e-3
     return {"updates": len(inputs), "repeats": repeats, "median_us": round(float(np.median(us)), 2),

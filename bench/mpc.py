@@ -6,8 +6,11 @@ python bench/mpc.py [--json] [--case case3] [--preset paper] [--samples 300]
    update, LPV interpolation, condensing when rho moved, solve): median and p99 in ms, for the
    shipped configuration (compiled step and QP kernel: active-set fast path + PIQP fallback,
    re-condense when rho moves > 1e-3), for the same configuration in the reference implementation
-   (``compiled=False``: the numpy/scipy code the kernels replaced), and for PIQP on every QP with
-   re-condensing every solve (the paper's literal loop).
+   (``kernels=controller_kernel.REFERENCE, mpc_kernels=mpc_kernels.REFERENCE``: the numpy/scipy code the
+   kernels replaced), and for PIQP on every QP with re-condensing every solve (the paper's literal loop).
+   The loop is ``sitl.harness.run_closed_loop``, so a step is one ``FlightCore.step`` (known-failure status,
+   commander, eq. 14 limits, the controller, clipped commands): before the flight core the timed step was
+   ``HoverController.update`` alone (which then computed the limits itself); see ``step_measures``.
 2. Records a sample of the QPs of that run (H, c, bounds) and solves each with PIQP dense (our
    setup/update path), our active-set kernel and its reference implementation, and, through
    qpsolvers, PIQP sparse, OSQP, DAQP and ProxQP: time per QP and the largest difference from our
@@ -30,6 +33,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from autopilot import controller_kernel  # noqa: E402
 from autopilot.config import controller_config, load_preset  # noqa: E402
 from autopilot.controller import HoverController  # noqa: E402
 from autopilot.mpc import CondensedMpc  # noqa: E402
@@ -39,35 +43,43 @@ from evtol.lpv import build_all_families  # noqa: E402
 from sitl.harness import run_closed_loop  # noqa: E402
 from sitl.scenario import load_scenario  # noqa: E402
 
+#: What the ``mpc_step`` times are now (written into the JSON).
+STEP_MEASURES = ("FlightCore.step on the steps that solve a QP (known-failure status, commander, eq. 14 limits, "
+                 "HoverController.update, clipped commands), as timed by sitl.harness.run_closed_loop; before the "
+                 "flight core this was HoverController.update alone, which then computed the limits itself")
+
 
 def _controller(af, fams, preset: str, solver: int, rho_tol: float | None, compiled: bool = True) -> HoverController:
     v = load_preset(preset)
     v["MPC_SOLVER"] = float(solver)
     if rho_tol is not None:
         v["MPC_RHO_TOL"] = rho_tol
-    return HoverController(af, controller_config(v), fams, compiled=compiled)
+    if compiled:
+        return HoverController(af, controller_config(v), fams)
+    return HoverController(af, controller_config(v), fams, kernels=controller_kernel.REFERENCE,
+                           mpc_kernels=REFERENCE)
 
 
 def step_latency(af, fams, case: str, preset: str, solver: int, rho_tol: float | None, duration: float,
                  record: list | None = None, compiled: bool = True) -> dict:
     ctl = _controller(af, fams, preset, solver, rho_tol, compiled)
     if record is not None:
-        # The compiled controller calls the MPC's checked-shape entry; the reference calls solve().
-        name = "_solve_compiled" if compiled else "solve"
-        orig = getattr(ctl.mpc, name)
+        # The controller calls CondensedMpc.solve (both implementations).
+        orig = ctl.mpc.solve
 
         def recording_solve(dx, dx_ref, lb, ub):
             record.append((ctl.mpc.hessian.copy(), ctl.mpc.gradient(dx, dx_ref), np.tile(lb, ctl.mpc.config.horizon),
                            np.tile(ub, ctl.mpc.config.horizon)))
             return orig(dx, dx_ref, lb, ub)
 
-        setattr(ctl.mpc, name, recording_solve)
+        ctl.mpc.solve = recording_solve  # type: ignore[method-assign]
     res = run_closed_loop(load_scenario(case), ctl, af, duration_s=duration)
     ms = 1e3 * res.solve_s
     return {"solver": "active_set+piqp" if solver == 1 else "piqp", "implementation": "compiled" if compiled
             else "reference", "rho_rebuild_tol": ctl.config.rho_rebuild_tol,
             "solve_steps": int(ms.size), "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
-            "max_ms": float(ms.max()), "active_set_solves": ctl.mpc.stats.active_set_solves,
+            "max_ms": float(ms.max()), "step_measures": STEP_MEASURES,
+            "active_set_solves": ctl.mpc.stats.active_set_solves,
             "piqp_solves": ctl.mpc.stats.piqp_solves, "qp_failures": ctl.counters.qp_failures}
 
 

@@ -5,8 +5,11 @@ python bench/step_profile.py [--json] [--duration 8] [--busy-poll-us 0]
 Runs the real plant and autopilot (case 3, lockstep, --speed-factor max), each with timing wrappers
 around its main functions (CPU time of the calling thread, time.thread_time, and wall time), and
 reports per simulated step: the piece's CPU time (kernel time of its syscalls included) and its wall
-time. Nested pieces are included in their parents. The wrappers cost ~2 us per call, so the
-absolute numbers are a little high; the default --busy-poll-us 0 keeps polling out of the waits.
+time. Nested pieces are included in their parents. The autopilot's step is ``Autopilot._control`` calling
+``FlightCore.step`` (fault detector -> commander -> eq. 14 limits -> controller); the plant publishes the
+ESC statuses and ODOMETRY each step (HIL_SENSOR only to a client that asks for it, which ours does not).
+The wrappers cost ~2 us per call, so the absolute numbers are a little high; the default --busy-poll-us 0
+keeps polling out of the waits.
 """
 
 from __future__ import annotations
@@ -38,27 +41,30 @@ def wrap(obj, name, key):
     setattr(obj, name, g)
 role, out_path = sys.argv[1], sys.argv[2]
 if role == "autopilot":
-    from autopilot import app, commander, controller, detector, gcs
+    from autopilot import app, commander, controller, core, detector, scheduler
     from evtol.wire import can_tcp, hil
     wrap(app.Autopilot, "run", "loop (all of it)")
-    wrap(app.Autopilot, "_control", "control step (cores + send)")
-    wrap(app, "flight_step", "  commander + controller")
-    wrap(controller.HoverController, "update", "    controller")
+    wrap(app.Autopilot, "_control", "control step (flight core + send)")
+    wrap(core.FlightCore, "step", "  flight core step")
+    wrap(detector.FaultDetector, "update", "    fault detector")
     wrap(commander.Commander, "update", "    commander")
-    wrap(detector.FaultDetector, "update", "  fault detector")
+    wrap(scheduler.InputLimits, "u_max", "    input limits (eq. 14)")
+    wrap(controller.HoverController, "update", "    controller")
     wrap(app.Autopilot, "_send", "  ESC commands: encode + send")
     wrap(app.Autopilot, "_ingest", "receive: HIL + CAN, parse")
     wrap(hil.MavStream, "poll", "  HIL recv + pymavlink parse")
     wrap(can_tcp.TcpCanBus, "recv_batch", "  CAN recv + records")
     wrap(app.Autopilot, "_wait", "wait for the plant")
     wrap(app.Autopilot, "_poll_gcs", "ground-station endpoint")
-    steps_key = "control step (cores + send)"
+    steps_key = "control step (flight core + send)"
     from autopilot.__main__ import main
 else:
     import sitl.plant as sp
     from evtol.wire import can_tcp, hil
     wrap(sp.PlantProcess, "run", "loop (all of it)")
-    wrap(sp.PlantProcess, "publish", "publish: ESC status + HIL")
+    wrap(sp.PlantProcess, "publish", "publish: ESC status + ODOMETRY")
+    wrap(sp.NonlinearPlant, "telemetry", "  ESC report (plant core)")
+    wrap(hil, "odometry_message", "  ODOMETRY build")
     wrap(sp.hil.MavStream, "send", "  HIL pack + send")
     wrap(can_tcp.HubLocalBus, "send_batch", "  CAN send (hub)")
     wrap(sp.PlantProcess, "collect", "collect the commands (incl. wait)")
@@ -66,7 +72,7 @@ else:
     wrap(sp.PlantProcess, "_sort_commands", "  decode + count commands")
     wrap(sp.NonlinearPlant, "step", "physics step (compiled)")
     wrap(sp.PlantProcess, "record", "recording")
-    steps_key = "publish: ESC status + HIL"
+    steps_key = "publish: ESC status + ODOMETRY"
     main = sp.main
 def dump():
     n = max(1, acc[steps_key][0])
