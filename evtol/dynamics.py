@@ -33,7 +33,16 @@ import numpy as np
 from numba import njit
 
 from evtol.airframe import Airframe
-from evtol.frames import N_PLANT_STATES, design_to_plant, plant_rate_to_design, quat_to_dcm
+from evtol.frames import (
+    N_PLANT_STATES,
+    ROTOR_SPEED,
+    S_N1,
+    S_QW,
+    design_to_plant,
+    plant_rate_to_design,
+    quat_to_dcm,
+)
+from evtol.messages import N_ROTORS
 
 # Parameter-vector layout.
 P_MASS = 0
@@ -147,7 +156,7 @@ def gear_loads(s: np.ndarray, p: np.ndarray) -> np.ndarray:
     Normal forces are 0 when the parameter vector has no ground (``pack_params(ground=False)``).
     """
     out = np.zeros((N_GEAR, 2))
-    q = s[6:10]
+    q = s[S_QW:S_QW + 4]
     R = quat_to_dcm(q / np.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2))
     for j in range(N_GEAR):
         d, normal, _, _, _ = _gear_contact(s, R, p, j)
@@ -165,7 +174,7 @@ def plant_derivative(s: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
     """
     sd = np.empty(N_PLANT_STATES, dtype=s.dtype)
     vx, vy, vz = s[3], s[4], s[5]
-    q = s[6:10]
+    q = s[S_QW:S_QW + 4]
     wx, wy, wz = s[10], s[11], s[12]
     R = quat_to_dcm(q)
     m = p[P_MASS]
@@ -180,8 +189,8 @@ def plant_derivative(s: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
     My = 0.0 * vx
     Mz = 0.0 * vx
     hz = 0.0 * vx
-    for i in range(6):
-        n = s[13 + i]
+    for i in range(N_ROTORS):
+        n = s[S_N1 + i]
         T = kT * n * n
         rx = p[P_R + 3 * i]
         ry = p[P_R + 3 * i + 1]
@@ -195,7 +204,7 @@ def plant_derivative(s: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
         else:
             Mz = Mz - Ip * K * spin * n * n
         hz = hz + Ip * spin * n
-        sd[13 + i] = -K * n * n + u[i]
+        sd[S_N1 + i] = -K * n * n + u[i]
     if p[P_GYRO] < 0.5:
         hz = 0.0 * hz
 
@@ -284,10 +293,10 @@ def input_limit(n: np.ndarray, p_avail_W: np.ndarray, p: np.ndarray) -> np.ndarr
     u_max_i = min(P_avail_i / (I_p n_i), u_cap): power-limited above the corner speed,
     torque-limited below it (finite as n -> 0). Zero available power gives u_max = 0.
     """
-    out = np.empty(6)
+    out = np.empty(N_ROTORS)
     ucap = p[P_UCAP]
     Ip = p[P_IP]
-    for i in range(6):
+    for i in range(N_ROTORS):
         out[i] = motor_input_limit(n[i], p_avail_W[i], ucap, Ip)
     return out
 
@@ -296,15 +305,15 @@ def input_limit(n: np.ndarray, p_avail_W: np.ndarray, p: np.ndarray) -> np.ndarr
 def esc_apply(u_cmd: np.ndarray, n: np.ndarray, p_avail_W: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Applied inputs (6,): the commanded u clipped to [0, u_max(n, P_avail)]."""
     umax = input_limit(n, p_avail_W, p)
-    out = np.empty(6)
-    for i in range(6):
+    out = np.empty(N_ROTORS)
+    for i in range(N_ROTORS):
         out[i] = min(max(u_cmd[i], 0.0), umax[i])
     return out
 
 
 @njit(cache=True)
 def _stage(s, u_cmd, p_avail_W, p):
-    u = esc_apply(u_cmd, s[13:19], p_avail_W, p)
+    u = esc_apply(u_cmd, s[S_N1:S_N1 + N_ROTORS], p_avail_W, p)
     return plant_derivative(s, u, p)
 
 
@@ -319,9 +328,9 @@ def rk4_step(s: np.ndarray, u_cmd: np.ndarray, p_avail_W: np.ndarray, p: np.ndar
     k3 = _stage(s + 0.5 * dt * k2, u_cmd, p_avail_W, p)
     k4 = _stage(s + dt * k3, u_cmd, p_avail_W, p)
     out = s + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    nq = np.sqrt(out[6] ** 2 + out[7] ** 2 + out[8] ** 2 + out[9] ** 2)
-    out[6:10] = out[6:10] / nq
-    for i in range(13, 19):
+    nq = np.sqrt(out[S_QW] ** 2 + out[S_QW + 1] ** 2 + out[S_QW + 2] ** 2 + out[S_QW + 3] ** 2)
+    out[S_QW:S_QW + 4] = out[S_QW:S_QW + 4] / nq
+    for i in range(S_N1, S_N1 + N_ROTORS):
         if out[i] < 0.0:
             out[i] = 0.0
     return out
@@ -331,9 +340,9 @@ def rk4_step(s: np.ndarray, u_cmd: np.ndarray, p_avail_W: np.ndarray, p: np.ndar
 def euler_step(s: np.ndarray, u_cmd: np.ndarray, p_avail_W: np.ndarray, p: np.ndarray, dt: float) -> np.ndarray:
     """Explicit Euler step (for the integrator comparison in bench/integrators.py only)."""
     out = s + dt * _stage(s, u_cmd, p_avail_W, p)
-    nq = np.sqrt(out[6] ** 2 + out[7] ** 2 + out[8] ** 2 + out[9] ** 2)
-    out[6:10] = out[6:10] / nq
-    for i in range(13, 19):
+    nq = np.sqrt(out[S_QW] ** 2 + out[S_QW + 1] ** 2 + out[S_QW + 2] ** 2 + out[S_QW + 3] ** 2)
+    out[S_QW:S_QW + 4] = out[S_QW:S_QW + 4] / nq
+    for i in range(S_N1, S_N1 + N_ROTORS):
         if out[i] < 0.0:
             out[i] = 0.0
     return out
@@ -370,7 +379,7 @@ def ground_state(af: Airframe) -> np.ndarray:
     """
     s = np.zeros(N_PLANT_STATES)
     s[2] = -(af.gear_height_m - static_gear_deflection_m(af))
-    s[6] = 1.0
+    s[S_QW] = 1.0
     return s
 
 
@@ -378,6 +387,6 @@ def hover_state(af: Airframe, altitude_m: float = 0.0) -> np.ndarray:
     """Plant state (19,) of steady healthy hover, level, heading north, at altitude_m above origin."""
     s = np.zeros(N_PLANT_STATES)
     s[2] = -altitude_m
-    s[6] = 1.0
-    s[13:19] = af.hover_speed_rad_s
+    s[S_QW] = 1.0
+    s[ROTOR_SPEED] = af.hover_speed_rad_s
     return s

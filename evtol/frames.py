@@ -49,7 +49,8 @@ N_INPUTS = 6
 # Plant-state slices (s, shape (19,)).
 POS_N = slice(0, 3)
 VEL_B = slice(3, 6)
-QUAT_NB = slice(6, 10)
+S_QW = 6  # s[6] = q_w; s[6:10] = q_NB (integer form for the compiled code)
+QUAT_NB = slice(S_QW, S_QW + 4)
 RATE_B = slice(10, 13)
 S_N1 = 13  # s[13] = n1
 ROTOR_SPEED = slice(S_N1, S_N1 + N_INPUTS)
@@ -122,11 +123,11 @@ def design_to_plant(x: np.ndarray) -> np.ndarray:
     s[5] = -x[X_VZ]
     q = np.empty(4, dtype=x.dtype)
     euler_to_quat(x[X_ROLL], x[X_PITCH], x[X_YAW], q)
-    s[6:10] = q
+    s[S_QW:S_QW + 4] = q
     s[10] = x[X_ROLL_RATE]
     s[11] = x[X_PITCH_RATE]
     s[12] = x[X_YAW_RATE]
-    s[13:19] = x[12:18]
+    s[S_N1:S_N1 + N_INPUTS] = x[X_N1:X_N1 + N_INPUTS]
     return s
 
 
@@ -140,7 +141,7 @@ def plant_to_design(s: np.ndarray) -> np.ndarray:
     x[X_PITCH_RATE] = s[11]
     x[X_ROLL_RATE] = s[10]
     x[X_YAW_RATE] = s[12]
-    q = s[6:10] / np.sqrt(np.sum(s[6:10] ** 2))
+    q = s[S_QW:S_QW + 4] / np.sqrt(np.sum(s[S_QW:S_QW + 4] ** 2))
     roll, pitch, yaw = quat_to_euler(q)
     x[X_ROLL] = roll
     x[X_PITCH] = pitch
@@ -148,7 +149,7 @@ def plant_to_design(s: np.ndarray) -> np.ndarray:
     x[X_DX] = s[1]
     x[X_DY] = s[0]
     x[X_DZ] = -s[2]
-    x[12:18] = s[13:19]
+    x[X_N1:X_N1 + N_INPUTS] = s[S_N1:S_N1 + N_INPUTS]
     return x
 
 
@@ -172,7 +173,7 @@ def plant_rate_to_design(x: np.ndarray, sdot: np.ndarray) -> np.ndarray:
     xd[X_DX] = sdot[1]
     xd[X_DY] = sdot[0]
     xd[X_DZ] = -sdot[2]
-    xd[12:18] = sdot[13:19]
+    xd[X_N1:X_N1 + N_INPUTS] = sdot[S_N1:S_N1 + N_INPUTS]
     return xd
 
 

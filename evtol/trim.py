@@ -17,7 +17,7 @@ from scipy.optimize import minimize
 
 from evtol.airframe import Airframe
 from evtol.dynamics import design_derivative, pack_params
-from evtol.frames import N_DESIGN_STATES, X_PITCH, X_ROLL
+from evtol.frames import N_DESIGN_STATES, X_PITCH, X_ROLL, X_ROTOR, X_VX, X_YAW_RATE
 from evtol.messages import N_ROTORS
 
 
@@ -89,12 +89,12 @@ def trim(af: Airframe, motor: int | None, power: float) -> Trim:
         x = np.zeros(N_DESIGN_STATES)
         x[X_ROLL] = z[len(free)]
         x[X_PITCH] = z[len(free) + 1]
-        x[12:18] = n
+        x[X_ROTOR] = n
         return x, K * n * n
 
     def accel(z: np.ndarray) -> np.ndarray:
         x, u = unpack(z)
-        return design_derivative(x, u, p)[0:6]
+        return design_derivative(x, u, p)[X_VX:X_YAW_RATE + 1]
 
     # Scale: accelerations in m/s^2 and rad/s^2 are O(10) per 1 rad/s of rotor speed.
     def power_cost(z: np.ndarray) -> float:
@@ -124,7 +124,7 @@ def trim(af: Airframe, motor: int | None, power: float) -> Trim:
     residual = float(np.max(np.abs(design_derivative(x0, u0, p))))
     if residual > 1e-8:
         raise TrimError(f"no hover equilibrium for motor {motor} at power {power} (residual {residual:.2e})")
-    n = x0[12:18].copy()
+    n = x0[X_ROTOR].copy()
     pct = 100.0 * (n / n_h) ** 3
     if np.any(pct[free] > 100.0 * af.peak_power_ratio + 1e-9):
         raise TrimError(

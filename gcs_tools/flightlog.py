@@ -36,6 +36,19 @@ from pathlib import Path
 import numpy as np
 from pymavlink import mavutil
 
+from evtol.frames import (
+    N_DESIGN_STATES,
+    X_DX,
+    X_DY,
+    X_DZ,
+    X_PITCH_RATE,
+    X_ROTOR,
+    X_VX,
+    X_VY,
+    X_VZ,
+    X_YAW,
+    X_YAW_RATE,
+)
 from evtol.metrics import table5_rmse
 from gcs_tools.link import StatusTextAssembler, mavlink
 from gcs_tools.telemetry import N_MOTORS, RPM_TO_RAD_S, quat_to_dcm
@@ -205,7 +218,7 @@ def build_flight(records: list[TlogRecord], stats: TlogStats | None = None) -> F
     pos = np.array(b.pos, float)
     t = pos[:, 0]
     K = t.size
-    x = np.full((K, 18), np.nan)
+    x = np.full((K, N_DESIGN_STATES), np.nan)
     vel_ned = pos[:, 4:7]
     att = np.array(b.att, float).reshape(-1, 7)
     quat = np.array(b.quat, float).reshape(-1, 5)
@@ -218,15 +231,15 @@ def build_flight(records: list[TlogRecord], stats: TlogStats | None = None) -> F
         raise FlightLogError("no ATTITUDE or ATTITUDE_QUATERNION in the log: body velocities need the attitude")
     for k in range(K):
         v_B = quat_to_dcm(q[k]).T @ vel_ned[k]
-        x[k, 0], x[k, 1], x[k, 2] = v_B[1], v_B[0], -v_B[2]
+        x[k, X_VX], x[k, X_VY], x[k, X_VZ] = v_B[1], v_B[0], -v_B[2]
     if att.shape[0]:
         a = _interp(t, att[:, 0], np.column_stack([att[:, 5], att[:, 4], att[:, 6], att[:, 1], att[:, 2],
                                                     np.unwrap(att[:, 3])]))
-        x[:, 3:9] = a
-    x[:, 9], x[:, 10], x[:, 11] = pos[:, 2], pos[:, 1], -pos[:, 3]
+        x[:, X_PITCH_RATE:X_YAW + 1] = a
+    x[:, X_DX], x[:, X_DY], x[:, X_DZ] = pos[:, 2], pos[:, 1], -pos[:, 3]
     esc = np.array(b.esc, float).reshape(-1, 1 + N_MOTORS)
     if esc.shape[0]:
-        x[:, 12:18] = _interp(t, esc[:, 0], esc[:, 1:])
+        x[:, X_ROTOR] = _interp(t, esc[:, 0], esc[:, 1:])
     b._flush_power()
     pwr = np.array(b.pwr, float).reshape(-1, 1 + N_MOTORS)
     refs = np.array(b.refs, float).reshape(-1, 5)
@@ -276,7 +289,7 @@ def flight_metrics(log: FlightLog, hover_power_W: float, t_from: float | None = 
                              f"(the log covers {log.t_s[0]:.3f} .. {log.t_s[-1]:.3f} s)")
     x = log.x[sel]
     t = log.t_s[sel]
-    if np.isnan(x[:, 0:6]).any():
+    if np.isnan(x[:, X_VX:X_YAW_RATE + 1]).any():
         raise FlightLogError("the window has samples without attitude or rates")
 
     rmse = table5_rmse(x)
@@ -287,7 +300,7 @@ def flight_metrics(log: FlightLog, hover_power_W: float, t_from: float | None = 
         peak, peak_motor = float(pct[i, j]), int(j) + 1
     else:
         peak, peak_motor = math.nan, 0
-    alt = x[:, 11]
+    alt = x[:, X_DZ]
     det = [e for e in log.events if e.kind == "detected" and t[0] <= e.t_s <= t[-1]]
     dt = np.diff(t)
     return {
@@ -299,9 +312,9 @@ def flight_metrics(log: FlightLog, hover_power_W: float, t_from: float | None = 
         "peak_power_motor": peak_motor,
         "peak_power_motor_tag": MOTOR_TAGS[peak_motor - 1] if peak_motor else "",
         "hover_power_W": float(hover_power_W),
-        "max_abs_vx_m_s": float(np.max(np.abs(x[:, 0]))),
-        "max_abs_vy_m_s": float(np.max(np.abs(x[:, 1]))),
-        "max_abs_vz_m_s": float(np.max(np.abs(x[:, 2]))),
+        "max_abs_vx_m_s": float(np.max(np.abs(x[:, X_VX]))),
+        "max_abs_vy_m_s": float(np.max(np.abs(x[:, X_VY]))),
+        "max_abs_vz_m_s": float(np.max(np.abs(x[:, X_VZ]))),
         "altitude_start_m": float(alt[0]),
         "altitude_loss_m": float(max(0.0, alt[0] - alt.min())),
         "final_altitude_error_m": float(alt[-1] - alt[0]),

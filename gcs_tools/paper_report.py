@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from evtol import plots
+from evtol.frames import X_ROTOR
 
 # Paper Table 5 (RMSE with zero references; rates in deg/s) and its peak-power rows.
 PAPER_TABLE5 = {
@@ -111,7 +112,7 @@ def _claims(s: Suite) -> list[tuple[str, bool, str]]:
     out.append(("fig5: LPV-plant and nonlinear-plant runs differ little (paper: 0.119 vs 0.127 m/s, 6%)",
                 rel < 0.25, f"peak V_z drop differs by {100 * rel:.1f}%; RMSE sums {f5['rmse']['sum']:.4f} vs "
                 f"{f5l['rmse']['sum']:.4f}"))
-    n = r[_key("fig5")].x[:, 12:18]
+    n = r[_key("fig5")].x[:, X_ROTOR]
     d16 = float(np.max(np.abs(n[:, 0] - n[:, 5])))
     out.append(("fig5: rotors 1 (FR) and 6 (RL) stay together", d16 < 2.0,
                 f"max abs(n1 - n6) = {d16:.2f} rad/s (final {abs(n[-1, 0] - n[-1, 5]):.3f} rad/s)"))
@@ -158,16 +159,16 @@ def _figures(s: Suite, figdir: Path) -> list[Path]:
                                      figdir / f"fig6_velocities_{p}.png", f"Fig. 6: cases 1-3 ({p})"))
     out.append(plots.plot_velocities([(c, r[_key(c)].t_s, r[_key(c)].x) for c in ("case4", "case5", "case6")],
                                      figdir / f"fig7_velocities_{p}.png", f"Fig. 7: cases 4-6 ({p})"))
-    out.append(plots.plot_rotor_speeds([(c, r[_key(c)].t_s, r[_key(c)].x[:, 12:18]) for c in ("case1", "case3")],
+    out.append(plots.plot_rotor_speeds([(c, r[_key(c)].t_s, r[_key(c)].x[:, X_ROTOR]) for c in ("case1", "case3")],
                                        figdir / f"fig8_rotors_case1_case3_{p}.png", f"Fig. 8 left: cases 1, 3 ({p})"))
-    out.append(plots.plot_rotor_speeds([("case6", r[_key("case6")].t_s, r[_key("case6")].x[:, 12:18])],
+    out.append(plots.plot_rotor_speeds([("case6", r[_key("case6")].t_s, r[_key("case6")].x[:, X_ROTOR])],
                                        figdir / f"fig8_rotors_case6_{p}.png", f"Fig. 8 right: case 6 ({p})"))
     a, c = r[_key("case3")], r[_key("case3", "mpc")]
     out.append(plots.plot_velocities([("AMPC", a.t_s, a.x), ("MPC", c.t_s, c.x)],
                                      figdir / f"fig9_velocities_ampc_mpc_{p}.png", f"Fig. 9: case 3 AMPC vs MPC ({p})"))
     out.append(plots.plot_rates_with_refs([("AMPC", a.t_s, a.x, a.ref), ("MPC", c.t_s, c.x, c.ref)],
                                           figdir / f"fig9_rates_ampc_mpc_{p}.png", f"Fig. 9 right: rates ({p})"))
-    out.append(plots.plot_rotor_speeds([("AMPC", a.t_s, a.x[:, 12:18]), ("MPC", c.t_s, c.x[:, 12:18])],
+    out.append(plots.plot_rotor_speeds([("AMPC", a.t_s, a.x[:, X_ROTOR]), ("MPC", c.t_s, c.x[:, X_ROTOR])],
                                        figdir / f"fig10_rotors_ampc_mpc_{p}.png", f"Fig. 10: AMPC vs MPC ({p})"))
     return out
 

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from evtol import plots
+from evtol.frames import X_DZ, X_PITCH_RATE, X_ROLL_RATE, X_VZ, X_YAW_RATE
 from gcs_tools.flightlog import FlightLog
 
 __all__ = ["plot_flight"]
@@ -46,11 +47,11 @@ def _rates(t: np.ndarray, x: np.ndarray, log: FlightLog, path: Path, title: str)
 
     fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
     sel = (log.ref_t_s >= t[0]) & (log.ref_t_s <= t[-1]) if log.ref_t_s.size else np.zeros(0, bool)
-    for ax, (label, idx) in zip(axes, [("pitch rate (deg/s)", 3), ("roll rate (deg/s)", 4),
-                                       ("yaw rate (deg/s)", 5)], strict=True):
+    for ax, (label, idx) in zip(axes, [("pitch rate (deg/s)", X_PITCH_RATE), ("roll rate (deg/s)", X_ROLL_RATE),
+                                       ("yaw rate (deg/s)", X_YAW_RATE)], strict=True):
         (line,) = ax.plot(t, np.degrees(x[:, idx]), lw=1.0, label="flight")
         if sel.any():  # Fig. 9's dashed lines: the MPC's eq. (15) rate references (REF_Q, REF_P, REF_R)
-            ax.plot(log.ref_t_s[sel], np.degrees(log.refs[sel, idx - 2]), lw=0.9, ls="--", color=line.get_color(),
+            ax.plot(log.ref_t_s[sel], np.degrees(log.refs[sel, idx - X_VZ]), lw=0.9, ls="--", color=line.get_color(),
                     label="MPC reference")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
@@ -68,7 +69,7 @@ def _altitude(t: np.ndarray, x: np.ndarray, log: FlightLog, path: Path, title: s
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 4))
-    ax.plot(t, x[:, 11], lw=1.0)
+    ax.plot(t, x[:, X_DZ], lw=1.0)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("height above home (m)")
     ax.grid(alpha=0.3)

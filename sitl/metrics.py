@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from evtol.frames import X_DZ, X_PITCH, X_PITCH_RATE, X_ROLL, X_ROTOR, X_VX, X_VY, X_VZ, X_YAW, X_YAW_RATE
 from evtol.metrics import table5_rmse
 
 # Settling band for settle_time_s: every rigid-body velocity inside it from then on.
@@ -49,8 +50,8 @@ class RunResult:
 
 
 def _settle_time(t: np.ndarray, x: np.ndarray) -> float:
-    speed_ok = np.all(np.abs(x[:, 0:3]) <= SETTLE_SPEED_M_S, axis=1)
-    rate_ok = np.all(np.abs(np.degrees(x[:, 3:6])) <= SETTLE_RATE_DEG_S, axis=1)
+    speed_ok = np.all(np.abs(x[:, X_VX:X_VZ + 1]) <= SETTLE_SPEED_M_S, axis=1)
+    rate_ok = np.all(np.abs(np.degrees(x[:, X_PITCH_RATE:X_YAW_RATE + 1])) <= SETTLE_RATE_DEG_S, axis=1)
     ok = speed_ok & rate_ok
     if not ok[-1]:
         return math.inf
@@ -63,10 +64,10 @@ def metrics(r: RunResult) -> dict:
     x = r.x
     rmse = table5_rmse(x)
     peak_idx = np.unravel_index(np.argmax(r.power_pct), r.power_pct.shape)
-    alt = x[:, 11]
+    alt = x[:, X_DZ]
     settle = _settle_time(r.t_s, x)
     alt_loss = float(max(0.0, alt[0] - alt.min()))
-    max_tilt = float(np.degrees(np.max(np.abs(x[:, 6:8]))))
+    max_tilt = float(np.degrees(np.max(np.abs(x[:, X_ROLL:X_PITCH + 1]))))
     violation = float(max(np.max(-r.u), np.max(r.u - r.u_max_true), 0.0))
     finite = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(r.u)))
     recovered = bool(
@@ -87,10 +88,10 @@ def metrics(r: RunResult) -> dict:
         "rmse": rmse,
         "peak_motor_power_pct": float(r.power_pct[peak_idx]),
         "peak_power_motor": int(peak_idx[1]) + 1,
-        "max_abs_vx_m_s": float(np.max(np.abs(x[:, 0]))),
-        "max_abs_vy_m_s": float(np.max(np.abs(x[:, 1]))),
-        "max_abs_vz_m_s": float(np.max(np.abs(x[:, 2]))),
-        "max_abs_yaw_deg": float(np.degrees(np.max(np.abs(x[:, 8])))),
+        "max_abs_vx_m_s": float(np.max(np.abs(x[:, X_VX]))),
+        "max_abs_vy_m_s": float(np.max(np.abs(x[:, X_VY]))),
+        "max_abs_vz_m_s": float(np.max(np.abs(x[:, X_VZ]))),
+        "max_abs_yaw_deg": float(np.degrees(np.max(np.abs(x[:, X_YAW])))),
         "max_tilt_deg": max_tilt,
         "altitude_loss_m": alt_loss,
         "final_altitude_error_m": float(alt[-1] - alt[0]),
@@ -105,5 +106,5 @@ def metrics(r: RunResult) -> dict:
             "p99": float(np.percentile(solve_ms, 99)),
             "count": int(r.solve_s.size),
         },
-        "final_rotor_speeds_rad_s": x[-1, 12:18].tolist(),
+        "final_rotor_speeds_rad_s": x[-1, X_ROTOR].tolist(),
     }

@@ -17,7 +17,8 @@ import numpy as np
 from evtol.airframe import AirframeError, load_airframe
 from evtol.cli import CliError, Parser, fraction, motor_number, positive_seconds, run_cli
 from evtol.dynamics import hover_state, pack_params, simulate_hold
-from evtol.frames import plant_to_design
+from evtol.frames import S_N1, X_PITCH, X_ROLL, X_YAW, plant_to_design
+from evtol.messages import N_ROTORS
 from evtol.trim import failed_rotor_speed
 from sitl.esc import MotorFailure, available_power_W
 
@@ -29,14 +30,14 @@ def run_openloop(af, motor: int, power: float, duration_s: float) -> dict:
     """Simulate and summarize; returns the JSON-able result (see module docstring)."""
     p = pack_params(af)
     s0 = hover_state(af)
-    u_hold = np.full(6, af.hover_input_rad_s2)
+    u_hold = np.full(N_ROTORS, af.hover_input_rad_s2)
     p_avail = available_power_W(af, (MotorFailure(motor, power, 0.0),), 0.0)
     n_steps = int(round(duration_s / DT_S))
     traj = simulate_hold(s0, u_hold, p_avail, p, DT_S, n_steps)
     stride = max(1, n_steps // 2000)
     x = np.array([plant_to_design(s) for s in traj[::stride]])
     t = np.arange(0, n_steps + 1, stride) * DT_S
-    failed = traj[:, 13 + motor - 1]
+    failed = traj[:, S_N1 + motor - 1]
     expected = failed_rotor_speed(af, power)
     return {
         "motor": motor,
@@ -44,15 +45,15 @@ def run_openloop(af, motor: int, power: float, duration_s: float) -> dict:
         "duration_s": n_steps * DT_S,
         "final_failed_rotor_speed_rad_s": float(failed[-1]),
         "expected_rad_s": float(expected),
-        "max_abs_pitch_deg": float(np.degrees(np.max(np.abs(x[:, 7])))),
-        "max_abs_roll_deg": float(np.degrees(np.max(np.abs(x[:, 6])))),
-        "max_abs_yaw_deg": float(np.degrees(np.max(np.abs(x[:, 8])))),
+        "max_abs_pitch_deg": float(np.degrees(np.max(np.abs(x[:, X_PITCH])))),
+        "max_abs_roll_deg": float(np.degrees(np.max(np.abs(x[:, X_ROLL])))),
+        "max_abs_yaw_deg": float(np.degrees(np.max(np.abs(x[:, X_YAW])))),
         "altitude_change_m": float(-traj[-1, 2] + traj[0, 2]),
         "series": {
             "t_s": t.tolist(),
             "failed_rotor_speed_rad_s": failed[::stride].tolist(),
-            "pitch_deg": np.degrees(x[:, 7]).tolist(),
-            "roll_deg": np.degrees(x[:, 6]).tolist(),
+            "pitch_deg": np.degrees(x[:, X_PITCH]).tolist(),
+            "roll_deg": np.degrees(x[:, X_ROLL]).tolist(),
         },
     }
 

@@ -19,7 +19,8 @@ from evtol.dynamics import (
     rk4_step,
     simulate_hold,
 )
-from evtol.frames import design_to_plant, quat_to_dcm
+from evtol.frames import QUAT_NB, RATE_B, ROTOR_SPEED, S_N1, S_QW, VEL_B, X_ROTOR, design_to_plant, quat_to_dcm
+from evtol.messages import N_ROTORS
 from evtol.trim import trim
 from sitl.esc import MotorFailure, available_power_W, healthy_power_W
 
@@ -29,8 +30,8 @@ SEED = 20240612
 
 def _torque_free_invariants(s: np.ndarray, J: np.ndarray, h_r_B: np.ndarray) -> tuple[np.ndarray, float]:
     """World-frame angular momentum R_NB (J w + h_r) and rotational kinetic energy 0.5 w' J w."""
-    w = s[10:13]
-    return quat_to_dcm(s[6:10]) @ (J @ w + h_r_B), 0.5 * float(w @ J @ w)
+    w = s[RATE_B]
+    return quat_to_dcm(s[QUAT_NB]) @ (J @ w + h_r_B), 0.5 * float(w @ J @ w)
 
 
 def _run_rk4(s: np.ndarray, p: np.ndarray, p_avail_W: np.ndarray, n_steps: int, J, h_r_B):
@@ -59,15 +60,15 @@ def test_tumbling_body_with_rotors_stopped_keeps_angular_momentum_and_energy(air
     J = airframe.inertia_kg_m2
     rng = np.random.default_rng(seed)
     s = hover_state(airframe)
-    s[13:19] = 0.0
-    s[10:13] = rng.normal(0.0, 0.5, 3)
+    s[ROTOR_SPEED] = 0.0
+    s[RATE_B] = rng.normal(0.0, 0.5, 3)
     s_end, err_H, err_E = _run_rk4(s, p, healthy_power_W(airframe), 10_000, J, np.zeros(3))
     assert err_H < CONSERVATION_RTOL
     assert err_E < CONSERVATION_RTOL
-    np.testing.assert_array_equal(s_end[13:19], 0.0)  # rotors stay stopped
-    np.testing.assert_allclose(s_end[3:6], 0.0, atol=1e-12)  # no force: no linear velocity appears
+    np.testing.assert_array_equal(s_end[ROTOR_SPEED], 0.0)  # rotors stay stopped
+    np.testing.assert_allclose(s_end[VEL_B], 0.0, atol=1e-12)  # no force: no linear velocity appears
     # The body did tumble: its attitude moved far from the start.
-    assert abs(s_end[6]) < 0.99
+    assert abs(s_end[S_QW]) < 0.99
 
 
 def test_gyrostat_with_free_spinning_unbalanced_rotors_keeps_total_angular_momentum(airframe):
@@ -82,9 +83,9 @@ def test_gyrostat_with_free_spinning_unbalanced_rotors_keeps_total_angular_momen
     J = airframe.inertia_kg_m2
     rng = np.random.default_rng(SEED)
     s = hover_state(airframe)
-    s[13:19] = rng.uniform(50.0, 120.0, 6)
-    s[10:13] = rng.normal(0.0, 0.5, 3)
-    h_r_B = np.array([0.0, 0.0, airframe.rotor_spin_kg_m2 * float(airframe.spin @ s[13:19])])
+    s[ROTOR_SPEED] = rng.uniform(50.0, 120.0, N_ROTORS)
+    s[RATE_B] = rng.normal(0.0, 0.5, 3)
+    h_r_B = np.array([0.0, 0.0, airframe.rotor_spin_kg_m2 * float(airframe.spin @ s[ROTOR_SPEED])])
     assert abs(h_r_B[2]) > 50.0  # really unbalanced
     s_end, err_H, err_E = _run_rk4(s, p, healthy_power_W(airframe), 10_000, J, h_r_B)
     assert err_H < CONSERVATION_RTOL
@@ -99,9 +100,9 @@ def test_gyrostat_with_free_spinning_unbalanced_rotors_keeps_total_angular_momen
 def test_free_fall_with_rotors_stopped_accelerates_down_at_g(airframe):
     p = pack_params(airframe, drag=False)
     s = hover_state(airframe)
-    s[13:19] = 0.0
+    s[ROTOR_SPEED] = 0.0
     sd = plant_derivative(s, np.zeros(6), p)
-    np.testing.assert_allclose(sd[3:6], [0.0, 0.0, airframe.gravity_m_s2], atol=1e-15)
+    np.testing.assert_allclose(sd[VEL_B], [0.0, 0.0, airframe.gravity_m_s2], atol=1e-15)
 
 
 def test_body_drag_opposes_velocity_on_every_axis(airframe, params):
@@ -110,8 +111,8 @@ def test_body_drag_opposes_velocity_on_every_axis(airframe, params):
     for axis in range(3):
         for v in (-3.0, 3.0):
             s1 = s.copy()
-            s1[3 + axis] = v
-            acc = plant_derivative(s1, u, params)[3 + axis]
+            s1[VEL_B.start + axis] = v
+            acc = plant_derivative(s1, u, params)[VEL_B.start + axis]
             expected = -0.5 * airframe.air_density_kg_m3 * airframe.drag_area_frd_m2[axis] * v * abs(v)
             assert acc == pytest.approx(expected / airframe.total_mass_kg, rel=1e-9, abs=1e-12)
 
@@ -128,12 +129,12 @@ def test_spun_up_rotor_yaws_the_body_opposite_to_its_spin(airframe, params, roto
     u[rotor] += extra
     spin = airframe.spin[rotor]
     sd = plant_derivative(s, u, params)
-    assert sd[13 + rotor] == pytest.approx(extra)  # the rotor spins up
+    assert sd[S_N1 + rotor] == pytest.approx(extra)  # the rotor spins up
     J_zz = airframe.inertia_kg_m2[2, 2]
     assert sd[12] == pytest.approx(-spin * airframe.rotor_spin_kg_m2 * extra / J_zz, rel=1e-12)
     traj = simulate_hold(s, u, healthy_power_W(airframe), params, DT_S, 500)
     assert np.sign(traj[-1, 12]) == -spin  # body yaw rate after 0.5 s
-    assert traj[-1, 13 + rotor] > airframe.hover_speed_rad_s
+    assert traj[-1, S_N1 + rotor] > airframe.hover_speed_rad_s
 
 
 def _moments_from_first_principles(airframe, n: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -162,7 +163,7 @@ def test_at_a_failure_trim_all_moments_vanish(airframe, params, motor, power):
     M = _moments_from_first_principles(airframe, t.rotor_speeds_rad_s, t.u0)
     np.testing.assert_allclose(M, 0.0, atol=1e-6)  # N m, against moments of order 1e4 N m per rotor
     s = design_to_plant(t.x0)
-    assert np.max(np.abs(plant_derivative(s, t.u0, params)[3:19])) < 1e-8
+    assert np.max(np.abs(plant_derivative(s, t.u0, params)[VEL_B.start:])) < 1e-8
 
 
 # ---- ESC limit, eq. (13)-(14) ---------------------------------------------------------------------------
@@ -222,7 +223,7 @@ def test_power_limited_rotor_decays_along_eq12_to_n_h_times_cube_root_of_r(airfr
     p_avail = available_power_W(airframe, (MotorFailure(1, power),), 0.0)
     u_hold = np.full(6, airframe.hover_input_rad_s2)
     traj = simulate_hold(hover_state(airframe), u_hold, p_avail, params, DT_S, 10_000)
-    n_fail = traj[:, 13]
+    n_fail = traj[:, S_N1]
     # Linearized about n_f the decay rate is 3 K n_f (1.8 1/s at r = 0.33): after 10 s the remaining
     # gap is about 30 rad/s x exp(-18) = 5e-7 rad/s.
     assert n_fail[-1] == pytest.approx(n_h * power ** (1.0 / 3.0), rel=1e-7)
@@ -244,7 +245,7 @@ def test_complex_and_float_design_derivative_agree(params):
     rng = np.random.default_rng(SEED + 1)
     for _ in range(50):
         x = rng.normal(0.0, 1.0, 18)
-        x[12:18] = rng.uniform(0.0, 150.0, 6)
+        x[X_ROTOR] = rng.uniform(0.0, 150.0, N_ROTORS)
         u = rng.uniform(0.0, 150.0, 6)
         f_real = design_derivative(x, u, params)
         f_cplx = design_derivative(x.astype(complex), u.astype(complex), params)

@@ -12,6 +12,12 @@ import pytest
 from evtol.dynamics import design_derivative, plant_derivative
 from evtol.frames import (
     N_DESIGN_STATES,
+    POS_N,
+    QUAT_NB,
+    RATE_B,
+    ROTOR_SPEED,
+    S_QW,
+    VEL_B,
     X_DX,
     X_DY,
     X_DZ,
@@ -19,6 +25,7 @@ from evtol.frames import (
     X_PITCH_RATE,
     X_ROLL,
     X_ROLL_RATE,
+    X_ROTOR,
     X_VX,
     X_VY,
     X_VZ,
@@ -32,6 +39,7 @@ from evtol.frames import (
     quat_to_euler,
 )
 from evtol.linearize import jacobians
+from evtol.messages import N_ROTORS
 
 SEED = 20240611
 
@@ -45,7 +53,7 @@ def _random_design_states(rng: np.random.Generator, n: int) -> np.ndarray:
     x[:, X_ROLL] = rng.uniform(-np.pi + 1e-3, np.pi - 1e-3, n)
     x[:, X_PITCH] = rng.uniform(-1.4, 1.4, n)
     x[:, X_YAW] = rng.uniform(-np.pi + 1e-3, np.pi - 1e-3, n)
-    x[:, 12:18] = rng.uniform(0.0, 150.0, size=(n, 6))
+    x[:, X_ROTOR] = rng.uniform(0.0, 150.0, size=(n, N_ROTORS))
     return x
 
 
@@ -78,7 +86,7 @@ def test_design_to_plant_to_design_round_trip_for_random_nonsingular_states():
     for x in _random_design_states(rng, 300):
         s = design_to_plant(x)
         assert s.shape == (19,)
-        assert np.linalg.norm(s[6:10]) == pytest.approx(1.0, abs=1e-14)
+        assert np.linalg.norm(s[QUAT_NB]) == pytest.approx(1.0, abs=1e-14)
         np.testing.assert_allclose(plant_to_design(s), x, rtol=0, atol=1e-12)
 
 
@@ -87,13 +95,14 @@ def test_plant_to_design_to_plant_round_trip_for_random_unit_quaternions():
     for _ in range(300):
         s = rng.normal(0.0, 3.0, 19)
         q = rng.normal(size=4)
-        s[6:10] = q / np.linalg.norm(q)
-        if abs(2 * (s[6] * s[8] - s[9] * s[7])) > np.sin(1.4):  # skip near gimbal lock
+        s[QUAT_NB] = q / np.linalg.norm(q)
+        qw, qx, qy, qz = s[QUAT_NB]
+        if abs(2 * (qw * qy - qz * qx)) > np.sin(1.4):  # skip near gimbal lock
             continue
         back = design_to_plant(plant_to_design(s))
-        sign = np.sign(back[6:10] @ s[6:10])  # q and -q are the same attitude
-        np.testing.assert_allclose(back[6:10] * sign, s[6:10], atol=1e-12)
-        np.testing.assert_allclose(np.delete(back, slice(6, 10)), np.delete(s, slice(6, 10)), atol=1e-12)
+        sign = np.sign(back[QUAT_NB] @ s[QUAT_NB])  # q and -q are the same attitude
+        np.testing.assert_allclose(back[QUAT_NB] * sign, s[QUAT_NB], atol=1e-12)
+        np.testing.assert_allclose(np.delete(back, QUAT_NB), np.delete(s, QUAT_NB), atol=1e-12)
 
 
 def test_euler_to_quaternion_to_euler_round_trip():
@@ -121,11 +130,11 @@ def test_quaternion_is_hamilton_body_to_ned_with_zyx_euler_angles():
 
 def test_table3_map_places_each_plant_quantity_at_the_paper_index():
     s = np.zeros(19)
-    s[6] = 1.0
-    s[0:3] = (10.0, 20.0, -30.0)  # 10 m north, 20 m east, 30 m up
-    s[3:6] = (1.0, 2.0, 3.0)  # forward, right, down (m/s)
-    s[10:13] = (0.1, 0.2, 0.3)  # p (roll), q (pitch), r (yaw) rad/s
-    s[13:19] = np.arange(1.0, 7.0)
+    s[S_QW] = 1.0
+    s[POS_N] = (10.0, 20.0, -30.0)  # 10 m north, 20 m east, 30 m up
+    s[VEL_B] = (1.0, 2.0, 3.0)  # forward, right, down (m/s)
+    s[RATE_B] = (0.1, 0.2, 0.3)  # p (roll), q (pitch), r (yaw) rad/s
+    s[ROTOR_SPEED] = np.arange(1.0, 7.0)
     x = plant_to_design(s)
     assert x[X_VX] == 2.0  # lateral (right)
     assert x[X_VY] == 1.0  # longitudinal (forward)
@@ -134,7 +143,7 @@ def test_table3_map_places_each_plant_quantity_at_the_paper_index():
     assert x[X_ROLL_RATE] == 0.1
     assert x[X_YAW_RATE] == 0.3  # minus the paper's theta_z rate: nose right positive
     assert (x[X_DX], x[X_DY], x[X_DZ]) == (20.0, 10.0, 30.0)
-    np.testing.assert_array_equal(x[12:18], np.arange(1.0, 7.0))
+    np.testing.assert_array_equal(x[X_ROTOR], np.arange(1.0, 7.0))
 
 
 def test_plant_rate_to_design_is_the_time_derivative_of_plant_to_design(params):

@@ -23,7 +23,7 @@ from evtol.dynamics import (
     simulate_hold,
     static_gear_deflection_m,
 )
-from evtol.frames import euler_to_quat
+from evtol.frames import POS_N, QUAT_NB, RATE_B, VEL_B, euler_to_quat
 from sitl.plant_core import LpvPlant, NonlinearPlant, PlantConfig
 
 DT_S = 1e-3
@@ -74,9 +74,9 @@ def test_gear_modes_are_slow_against_the_1ms_rk4_step_and_damped(airframe):
 def test_sitting_still_with_rotors_off_for_10s_does_not_drift(airframe, ground_params, peak_power):
     s0 = ground_state(airframe)
     traj = simulate_hold(s0, np.zeros(6), peak_power, ground_params, DT_S, 10_000)
-    assert np.max(np.abs(traj[:, 0:3] - s0[0:3])) < 1e-12
-    assert np.max(np.abs(traj[:, 3:6])) < 1e-12 and np.max(np.abs(traj[:, 10:13])) < 1e-12
-    np.testing.assert_array_equal(traj[-1, 6:10], s0[6:10])
+    assert np.max(np.abs(traj[:, POS_N] - s0[POS_N])) < 1e-12
+    assert np.max(np.abs(traj[:, VEL_B])) < 1e-12 and np.max(np.abs(traj[:, RATE_B])) < 1e-12
+    np.testing.assert_array_equal(traj[-1, QUAT_NB], s0[QUAT_NB])
 
 
 def test_drop_from_half_a_metre_settles_without_bouncing_off(airframe, ground_params, peak_power):
@@ -92,7 +92,7 @@ def test_drop_from_half_a_metre_settles_without_bouncing_off(airframe, ground_pa
     assert pen[first:].min() > 0.0
     # Settled at the static equilibrium within 5 s.
     np.testing.assert_allclose(traj[-1, 2], ground_state(airframe)[2], atol=1e-6)
-    assert np.max(np.abs(traj[-1, 3:6])) < 1e-5
+    assert np.max(np.abs(traj[-1, VEL_B])) < 1e-5
 
 
 def test_drop_converges_with_the_step_size(airframe, ground_params, peak_power):
@@ -119,7 +119,7 @@ def test_sliding_friction_is_coulomb_and_stops_the_vehicle(airframe, ground_para
     # (measured 0.091 m) because the nose-down rocking loads the front gear and takes energy.
     coulomb_m = 1.0 / (2 * mu_g)
     assert 0.8 * coulomb_m < traj[-1, 0] < coulomb_m
-    assert np.max(np.abs(traj[-1, 3:6])) < 1e-4 and np.max(np.abs(traj[-1, 10:13])) < 1e-4
+    assert np.max(np.abs(traj[-1, VEL_B])) < 1e-4 and np.max(np.abs(traj[-1, RATE_B])) < 1e-4
 
 
 def test_tilted_drop_with_forward_speed_settles_level_and_keeps_its_heading(airframe, ground_params, peak_power):
@@ -127,15 +127,16 @@ def test_tilted_drop_with_forward_speed_settles_level_and_keeps_its_heading(airf
     s0[2] -= 0.5
     q = np.empty(4)
     euler_to_quat(0.05, 0.08, 0.3, q)
-    s0[6:10] = q
+    s0[QUAT_NB] = q
     s0[3] = 0.5
     traj = simulate_hold(s0, np.zeros(6), peak_power, ground_params, DT_S, 10_000)
     end = traj[-1]
     np.testing.assert_allclose(end[2], ground_state(airframe)[2], atol=1e-6)
-    assert abs(end[7]) < 1e-6 and abs(end[8]) < 1e-6  # level
-    yaw = math.atan2(2 * (end[6] * end[9] + end[7] * end[8]), 1 - 2 * (end[8] ** 2 + end[9] ** 2))
+    qw, qx, qy, qz = end[QUAT_NB]
+    assert abs(qx) < 1e-6 and abs(qy) < 1e-6  # level
+    yaw = math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy ** 2 + qz ** 2))
     assert yaw == pytest.approx(0.3, abs=0.02)
-    assert np.max(np.abs(end[3:6])) < 1e-6 and np.max(np.abs(end[10:13])) < 1e-6
+    assert np.max(np.abs(end[VEL_B])) < 1e-6 and np.max(np.abs(end[RATE_B])) < 1e-6
 
 
 def test_contact_forces_are_zero_above_the_ground_so_the_hover_model_is_unchanged(airframe, ground_params, params):
@@ -143,8 +144,8 @@ def test_contact_forces_are_zero_above_the_ground_so_the_hover_model_is_unchange
     u = np.full(6, airframe.hover_input_rad_s2)
     for altitude_m in (airframe.gear_height_m + 1e-6, 10.0, 100.0):
         s = hover_state(airframe, altitude_m)
-        s[3:6] = (0.3, -0.2, 0.5)
-        s[10:13] = (0.01, -0.02, 0.03)
+        s[VEL_B] = (0.3, -0.2, 0.5)
+        s[RATE_B] = (0.01, -0.02, 0.03)
         np.testing.assert_array_equal(plant_derivative(s, u, ground_params), plant_derivative(s, u, params))
         assert np.all(gear_loads(s, ground_params)[:, 1] == 0.0)
 
@@ -158,8 +159,8 @@ def test_ground_contact_switch_off_lets_the_vehicle_fall_through(airframe, peak_
 
 def test_contact_derivative_is_complex_step_exact(airframe, ground_params):
     s = ground_state(airframe)
-    s[3:6] = (0.2, -0.1, 0.3)  # sliding and sinking: both friction branches' regions
-    s[10:13] = (0.01, 0.02, -0.01)
+    s[VEL_B] = (0.2, -0.1, 0.3)  # sliding and sinking: both friction branches' regions
+    s[RATE_B] = (0.01, 0.02, -0.01)
     u = np.zeros(6)
     h = 1e-30
     for j in (2, 3, 5, 11):

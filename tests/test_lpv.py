@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from evtol.dynamics import rk4_step
-from evtol.frames import design_to_plant, plant_to_design
+from evtol.frames import X_N1, X_ROTOR, X_VZ, design_to_plant, plant_to_design
 from evtol.linearize import LinearModel, discretize_zoh, jacobians, jacobians_fd
 from evtol.lpv import RHO_GRID, build_family, power_of_rho, rho_from_speed
+from evtol.messages import N_ROTORS
 from evtol.trim import trim
 
 DT_S = 1e-3
@@ -42,11 +43,11 @@ def test_complex_step_jacobians_agree_with_central_finite_differences(params, tr
 def test_jacobians_have_the_expected_physical_entries_at_hover(airframe, params, trims):
     Ac, Bc = jacobians(trims["healthy"].x0, trims["healthy"].u0, params)
     K, n_h = airframe.resistant_coefficient_1_rad, airframe.hover_speed_rad_s
-    np.testing.assert_allclose(np.diag(Ac)[12:18], -2 * K * n_h, rtol=1e-12)  # d(ndot)/dn of eq. (12)
-    np.testing.assert_allclose(Bc[12:18], np.eye(6), atol=1e-15)  # d(ndot)/du = 1
+    np.testing.assert_allclose(np.diag(Ac)[X_ROTOR], -2 * K * n_h, rtol=1e-12)  # d(ndot)/dn of eq. (12)
+    np.testing.assert_allclose(Bc[X_ROTOR], np.eye(N_ROTORS), atol=1e-15)  # d(ndot)/du = 1
     # Thrust: d(Vz up)/dn_i = 2 k_T n_h / m for every rotor.
     np.testing.assert_allclose(
-        Ac[2, 12:18], 2 * airframe.thrust_coefficient_N_s2 * n_h / airframe.total_mass_kg, rtol=1e-12
+        Ac[X_VZ, X_ROTOR], 2 * airframe.thrust_coefficient_N_s2 * n_h / airframe.total_mass_kg, rtol=1e-12
     )
 
 
@@ -96,7 +97,7 @@ def test_discrete_model_predicts_the_nonlinear_plant_for_a_small_input_step(airf
     dx_nl = plant_to_design(s) - x0
     scale = np.maximum(np.abs(dx_nl), 1e-9)
     assert np.max(np.abs(dx - dx_nl) / scale) < 0.01
-    assert abs(dx_nl[13]) > 0.05  # rotor 2 really moved (~0.1 rad/s)
+    assert abs(dx_nl[X_N1 + 1]) > 0.05  # rotor 2 really moved (~0.1 rad/s)
 
 
 # ---- the family -----------------------------------------------------------------------------------------
@@ -115,7 +116,7 @@ def test_grid_point_rho_i_is_the_trim_whose_failed_rotor_speed_maps_to_rho_i(air
     n_h = airframe.hover_speed_rad_s
     for i, rho in enumerate(RHO_GRID):
         r = power_of_rho(rho)
-        n_fail = family_motor1.x0[i, 12]
+        n_fail = family_motor1.x0[i, X_N1]
         assert n_fail == pytest.approx(n_h * r ** (1.0 / 3.0), abs=1e-12)
         assert rho_from_speed(n_fail, n_h) == (pytest.approx(rho, abs=1e-12), False)
         t = trim(airframe, 1, r)
@@ -124,8 +125,8 @@ def test_grid_point_rho_i_is_the_trim_whose_failed_rotor_speed_maps_to_rho_i(air
         np.testing.assert_array_equal(family_motor1.B[i], B)
     # Grid points 2 and 3 are r = 2/3 and 1/3: failed rotor at 88.0 and 69.8 rad/s (Table 2: 87.7, 69.6
     # at r = 0.66, 0.33, i.e. rho = 2.02 and 3.01).
-    assert family_motor1.x0[1, 12] == pytest.approx(87.97, abs=0.01)
-    assert family_motor1.x0[2, 12] == pytest.approx(69.82, abs=0.01)
+    assert family_motor1.x0[1, X_N1] == pytest.approx(87.97, abs=0.01)
+    assert family_motor1.x0[2, X_N1] == pytest.approx(69.82, abs=0.01)
 
 
 def test_healthy_grid_point_is_the_same_model_for_every_failed_motor(family_motor1, family_motor4):

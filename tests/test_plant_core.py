@@ -7,6 +7,7 @@ import numpy as np
 
 from evtol.airframe import load_airframe
 from evtol.dynamics import P_UCAP, esc_apply, input_limit, rk4_step
+from evtol.frames import ROTOR_SPEED
 from sitl.esc import MotorFailure, available_power_W
 from sitl.plant_core import FLAG_POWER_LIMIT, FLAG_TORQUE_LIMIT, NonlinearPlant, PlantConfig, specific_force_B
 
@@ -39,9 +40,9 @@ def test_fused_step_and_cached_power_equal_the_separate_functions_bit_for_bit():
         u = af.hover_input_rad_s2 * (1.0 + 0.6 * rng.standard_normal(6))
         p_avail = available_power_W(af, failures, k * cfg.dt_s)
         assert np.array_equal(pl.available_power_W(), p_avail), k
-        u_applied = esc_apply(u, s[13:19], p_avail, pl.p)
-        flags = _flags(u, s[13:19], p_avail, pl.p)
-        u_max = input_limit(s[13:19], p_avail, pl.p)
+        u_applied = esc_apply(u, s[ROTOR_SPEED], p_avail, pl.p)
+        flags = _flags(u, s[ROTOR_SPEED], p_avail, pl.p)
+        u_max = input_limit(s[ROTOR_SPEED], p_avail, pl.p)
         s = rk4_step(s, u, p_avail, pl.p, cfg.dt_s)
         pl.step(u)
         n, u_max_got, u_applied_got = pl.applied()

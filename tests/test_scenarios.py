@@ -11,6 +11,7 @@ import functools
 import numpy as np
 import pytest
 
+from evtol.frames import X_ROTOR
 from sitl.run import run_case
 
 
@@ -63,7 +64,7 @@ def test_fig5_lpv_plant_and_nonlinear_plant_differ_little():
 
 def test_fig5_failed_rotor_and_its_partner_end_at_the_table2_speed():
     res, _ = _run("fig5")
-    n = res.x[-1, 12:18]
+    n = res.x[-1, X_ROTOR]
     assert n[0] == pytest.approx(69.6, rel=0.005) and n[5] == pytest.approx(69.6, rel=0.005)
     assert np.all(np.abs(n[1:5] - 113.2) < 0.005 * 113.2)
 

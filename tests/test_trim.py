@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from evtol.dynamics import design_derivative
+from evtol.frames import X_ROTOR, X_YAW
 from evtol.messages import N_ROTORS
 from evtol.trim import TrimError, failed_rotor_speed, rho_of_speed, trim
 from sitl import trim as trim_cli
@@ -78,9 +79,9 @@ def test_every_trim_is_a_fixed_point_of_the_nonlinear_model(airframe, params, mo
         assert t.rotor_speeds_rad_s[motor - 1] == pytest.approx(failed_rotor_speed(airframe, power), abs=1e-12)
         assert t.motor_power_pct[motor - 1] == pytest.approx(100.0 * power, abs=1e-9)
         np.testing.assert_allclose(t.u0, airframe.resistant_coefficient_1_rad * t.rotor_speeds_rad_s**2)
-        np.testing.assert_array_equal(t.x0[12:18], t.rotor_speeds_rad_s)
+        np.testing.assert_array_equal(t.x0[X_ROTOR], t.rotor_speeds_rad_s)
         # Hover: no speed, no rate, level within numerical noise.
-        np.testing.assert_allclose(t.x0[:9], 0.0, atol=1e-9)
+        np.testing.assert_allclose(t.x0[:X_YAW + 1], 0.0, atol=1e-9)
 
 
 @pytest.mark.parametrize("motor", range(1, 7))
