@@ -324,11 +324,13 @@ class Commander:
         self._land_since: float | None = None
         self._reset_pending = False
         self._events: list[FlightEvent] = []
+        #: The last output while holding steadily (see ``update``); any command or phase change drops it.
+        self._holding_out: CommanderOutput | None = None
 
     # ---- read-only views ------------------------------------------------------------------------
     @property
     def armed(self) -> bool:
-        return self.phase is not Phase.DISARMED
+        return self._phase is not Phase.DISARMED
 
     @property
     def status(self) -> FailureStatus:
@@ -336,11 +338,11 @@ class Commander:
 
     def landed_state(self) -> LandedState:
         """MAV landed state: from the phase; when disarmed, IN_AIR if the vehicle is moving (> 1 m/s)."""
-        if self.phase is Phase.DISARMED:
+        if self._phase is Phase.DISARMED:
             if self._x is not None and float(np.linalg.norm(self._x[0:3])) > 1.0:
                 return LandedState.IN_AIR
             return LandedState.ON_GROUND
-        return _LANDED[self.phase]
+        return self._landed_phase
 
     def system_status(self) -> int:
         """MAV_STATE: STANDBY disarmed, ACTIVE armed, CRITICAL with a reported motor failure,
@@ -493,8 +495,20 @@ class Commander:
         self, now_s: float, x: np.ndarray | None, status: FailureStatus = HEALTHY, u_prev: np.ndarray | None = None
     ) -> CommanderOutput:
         """One step; see the module docstring. Raises ValueError on a wrong shape or time going back."""
-        dt = self._step_dt(now_s)
+        held = self._holding_out
+        dt = self._step_dt(now_s)  # (clears the steady-hold output: read above)
         self.counters.updates += 1
+        if (held is not None and status is self._status and self._prev_valid and type(x) is np.ndarray
+                and type(u_prev) is np.ndarray and x.shape == (N_DESIGN_STATES,) and u_prev.shape == (N_ROTORS,)
+                and x.dtype == np.float64 and u_prev.dtype == np.float64 and all_finite(x) and all_finite(u_prev)):
+            # Steady hover hold (the same phase, status and hold point as on the last step, the profile at
+            # rest on its target): everything the full path below would do comes down to remembering the
+            # measurement and the command, and its output equals the last one.
+            self._last_good_u = u_prev.copy()
+            self._x = x.copy()
+            self._x_time = now_s
+            self._holding_out = held
+            return held
         c = self.config
         if not isinstance(status, FailureStatus):
             raise ValueError(f"status must be a FailureStatus, got {status!r}")
@@ -515,7 +529,7 @@ class Commander:
             self.counters.bad_measurements += 1
             self._valid_since = None
         self._prev_valid = valid
-        if status != self._status:
+        if status is not self._status and status != self._status:
             # Report a new failed motor or a clear; small moves of the fraction (the detector's probe
             # pulses, estimate refinements) are the detector's to report, not a phase event.
             if status.failed and status.motor != self._status.motor:
@@ -551,19 +565,27 @@ class Commander:
         reset = self._reset_pending and u is None
         if reset:
             self._reset_pending = False
-        flying = self.phase in (Phase.TAKEOFF, Phase.HOVER_HOLD, Phase.LAND, Phase.FAILSAFE)
+        flying = self._flying
         hold = None
         if u is None:
             lead = (self._vel + c.reference_tau_s * self._acc) / c.vz_gain_1_s if c.vz_gain_1_s > 0 else 0.0
             hold = HoldPoint(self._hold.east_m, self._hold.north_m, self._pos + lead, self._hold.yaw_rad)
-        events = tuple(self._events)
-        self._events.clear()
+        if self._events:
+            events = tuple(self._events)
+            self._events.clear()
+        else:
+            events = ()
         # CommanderOutput(...) without the frozen dataclass __init__ (one object.__setattr__ per field, about
         # 5 us a step): the same instance, its __dict__ set in one call (CommanderOutput has no __post_init__).
         out = _new_object(CommanderOutput)
+        # The fast path above may return this output again while nothing changes: hover hold, a valid
+        # measurement, no event, the controller not to be reset, the profile at rest on its target.
+        if (self._phase is Phase.HOVER_HOLD and valid and not events and not reset and self._vel == 0.0
+                and self._acc == 0.0 and self._target is not None and self._pos == self._target):
+            self._holding_out = out
         _object_setattr(out, "__dict__", {
-            "u": u, "hold": hold, "reset_controller": reset, "phase": self.phase,
-            "flight_mode": self.phase.flight_mode, "landed_state": self.landed_state(), "armed": self.armed,
+            "u": u, "hold": hold, "reset_controller": reset, "phase": self._phase,
+            "flight_mode": self._flight_mode, "landed_state": self.landed_state(), "armed": self.armed,
             "system_status": self.system_status(), "failure": self._status,
             "profile_up_m": self._pos if flying else math.nan, "profile_vz_m_s": self._vel if flying else math.nan,
             "target_up_m": self._target if (flying and self._target is not None) else math.nan, "events": events})
@@ -571,8 +593,12 @@ class Commander:
 
     # ---- internals ------------------------------------------------------------------------------
     def _time(self, now_s: float) -> None:
-        """Check that time is finite and does not go back (commands and updates share one clock)."""
-        if isinstance(now_s, bool) or not (isinstance(now_s, numbers.Real) and math.isfinite(now_s)):
+        """Check that time is finite and does not go back (commands and updates share one clock). Every
+        command passes here first, so this is also where a command ends the steady-hold fast path."""
+        self._holding_out = None
+        if type(now_s) is not float and (isinstance(now_s, bool) or not isinstance(now_s, numbers.Real)):
+            raise ValueError(f"now_s must be a finite number of seconds, got {now_s!r}")
+        if not math.isfinite(now_s):
             raise ValueError(f"now_s must be a finite number of seconds, got {now_s!r}")
         if self._now is not None and now_s < self._now:
             raise ValueError(f"time went backwards: {now_s} s after {self._now} s")
@@ -623,6 +649,19 @@ class Commander:
 
     def _event(self, now_s: float, text: str, severity: Severity = Severity.INFO) -> None:
         self._events.append(FlightEvent(float(now_s), "commander", severity, text))
+
+    @property
+    def phase(self) -> Phase:
+        return self._phase
+
+    @phase.setter
+    def phase(self, phase: Phase) -> None:
+        # What the ground station sees follows from the phase: looked up once per change, not per step (an
+        # enum's hash is a Python call).
+        self._phase = phase
+        self._flight_mode = phase.flight_mode
+        self._landed_phase = _LANDED.get(phase)
+        self._flying = phase in (Phase.TAKEOFF, Phase.HOVER_HOLD, Phase.LAND, Phase.FAILSAFE)
 
     def _enter(self, phase: Phase, now_s: float, event: str) -> None:
         self.phase = phase

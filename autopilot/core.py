@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 from autopilot.commander import Commander, CommanderConfig, CommanderOutput
 from autopilot.control import Controller, ControlOutput
@@ -101,7 +101,10 @@ class CoreCounters:
     air_starts: int = 0
 
 
-@njit(cache=True)
+_ANY_F64_VECTOR = types.Array(types.float64, 1, "A", readonly=True, aligned=False)
+
+
+@njit(types.int64(_ANY_F64_VECTOR, _ANY_F64_VECTOR, types.float64[::1]), cache=True)
 def clip_commands(u: np.ndarray, hi: np.ndarray, out: np.ndarray) -> int:
     """out = u clipped to [0, hi] with NaN, inf and negatives (and -0.0) sent as 0; returns how many entries
     changed. (The numpy reference: ``np.where((u > 0) & np.isfinite(u), np.minimum(u, hi), 0.0)``.)"""
@@ -157,6 +160,7 @@ class FlightCore:
         self.counters = CoreCounters()
         self._commander_config = commander_config or CommanderConfig()
         self._command_max = np.full(N_ROTORS, float(command_max_rad_s2))
+        self._wire_limited = math.isfinite(command_max_rad_s2)
         self._hover_speed = airframe.hover_speed_rad_s
         self._start()
 
@@ -195,9 +199,8 @@ class FlightCore:
         self.t_s = t_s
         source = self.status_source
         status = source.update(t_s, self._u_prev, esc)
-        events: list[FlightEvent] = []
-        for ev in source.last_events:
-            events.append(FlightEvent(ev.t_s, "detector", ev.severity, ev.text))
+        detected = source.last_events
+        events = [FlightEvent(ev.t_s, "detector", ev.severity, ev.text) for ev in detected] if detected else None
         cmd = self.commander
         if self._first:
             self._first = False
@@ -207,7 +210,7 @@ class FlightCore:
                     counters.air_starts += 1
         co = cmd.update(t_s, x, status, self._u_prev)
         if co.events:
-            events.extend(co.events)
+            events = [*(events or ()), *co.events]
         u_out = np.empty(N_ROTORS)
         if co.u is not None:
             ctrl = None
@@ -227,13 +230,13 @@ class FlightCore:
                 counters.qp_failures += 1
             if ctrl.fallback:
                 counters.fallback_steps += 1
-            hi = np.minimum(u_max, self._command_max) if self._command_max[0] < math.inf else u_max
+            hi = np.minimum(u_max, self._command_max) if self._wire_limited else u_max
             clipped = clip_commands(np.asarray(ctrl.u, dtype=float), hi, u_out)
         if clipped:
             counters.commands_clipped += 1
         self._u_prev = u_out
         out = _step_output(t_s=t_s, u=u_out, status=status, estimate=source.estimate, u_max=u_max, control=ctrl,
-                           commander=co, events=tuple(events), x=x, esc=esc)
+                           commander=co, events=tuple(events) if events else (), x=x, esc=esc)
         self.last = out
         return out
 
@@ -255,3 +258,11 @@ class KnownStatus:
     @property
     def estimate(self) -> FailureStatus:
         return self.status
+
+
+def _warm_up() -> None:
+    """The compiled helper once at import, so that no step pays for loading it."""
+    clip_commands(np.zeros(N_ROTORS), np.ones(N_ROTORS), np.empty(N_ROTORS))
+
+
+_warm_up()

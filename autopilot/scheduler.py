@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 from evtol.airframe import Airframe
 from evtol.dynamics import P_IP, P_UCAP, motor_input_limit, pack_params
@@ -26,8 +26,12 @@ from evtol.frames import X_N1, X_ROTOR
 from evtol.lpv import rho_of_power_fraction, rho_of_speed
 from evtol.messages import N_ROTORS, FailureStatus
 
+_ANY_F64_VECTOR = types.Array(types.float64, 1, "A", readonly=True, aligned=False)
 
-@njit(cache=True)
+
+# An explicit signature (any float64 vector, read-only or strided included): compiled at import, and a call
+# skips the dispatcher's type inference (about 2 us of a 1 ms step otherwise).
+@njit(types.float64[::1](_ANY_F64_VECTOR, _ANY_F64_VECTOR, _ANY_F64_VECTOR), cache=True)
 def measured_input_limit(x: np.ndarray, p_avail_W: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Eq. (14) at the measured rotor speeds x[12:18] of a Table 3 state x (18,): u_max (6,) rad/s^2.
 

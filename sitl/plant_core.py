@@ -36,10 +36,13 @@ from evtol.dynamics import (
     plant_derivative,
     rk4_step,
 )
-from evtol.frames import ROTOR_SPEED, S_N1, X_ROTOR, design_to_plant, plant_to_design, quat_to_dcm
+from evtol.frames import ROTOR_SPEED, S_N1, X_ROTOR, all_finite, design_to_plant, plant_to_design, quat_to_dcm
 from evtol.lpv import LPVFamily, build_family, rho_from_speed
 from evtol.messages import N_ROTORS, EscFlags, EscTelemetry
 from sitl.esc import MotorFailure, available_power_W
+
+_new_object = object.__new__
+_object_setattr = object.__setattr__
 
 FLAG_POWER_LIMIT = int(EscFlags.POWER_LIMIT)  # module constants: numba reads them at compile time
 FLAG_TORQUE_LIMIT = int(EscFlags.TORQUE_LIMIT)
@@ -288,7 +291,10 @@ class NonlinearPlant:
             n = n + self.rng.normal(0.0, cfg.esc_speed_noise_rad_s, N_ROTORS)
         if cfg.esc_power_noise_W > 0:
             power = power + self.rng.normal(0.0, cfg.esc_power_noise_W, N_ROTORS)
-        rep = EscTelemetry(k, n, power, self._c.flags.copy())
+        # EscTelemetry(...) without the frozen dataclass __init__ (one object.__setattr__ per field).
+        rep = _new_object(EscTelemetry)
+        _object_setattr(rep, "__dict__", {"step": k, "rotor_speed_rad_s": n, "power_W": power,
+                                          "flags": self._c.flags.copy()})
         self._report = rep
         return rep
 
@@ -307,7 +313,7 @@ class NonlinearPlant:
 
     def _accept(self, u_cmd: np.ndarray) -> np.ndarray:
         u = np.asarray(u_cmd, dtype=float)
-        if u.shape != (N_ROTORS,) or not np.all(np.isfinite(u)):
+        if u.shape != (N_ROTORS,) or not all_finite(u):
             self._c.counters.bad_commands += 1
             return self._c.u_cmd
         self._c.u_cmd = u.copy()
