@@ -1,8 +1,8 @@
 """Reproduce the paper's experiments and write docs/results.md with figures (python -m gcs_tools report).
 
-Runs fig5 (nonlinear and LPV plant), cases 1-6 with the adaptive MPC and case 3 with the conventional
-MPC, for each controller preset, in process (sitl.run.run_case). Everything in results.md is measured
-by this run; the paper's numbers are quoted from its Table 5 and text.
+Runs fig5 (nonlinear and LPV plant), cases 1-6 with the adaptive MPC, the conventional MPC and the
+gain-scheduled LQR baseline, for each controller preset, in process (sitl.run.run_case). Everything in
+results.md is measured by this run; the paper's numbers are quoted from its Table 5 and text.
 """
 
 from __future__ import annotations
@@ -41,6 +41,10 @@ TAGS = ("FR", "FL", "MR", "ML", "RR", "RL")
 RUNS = [("fig5", "ampc", "nonlinear"), ("fig5", "ampc", "lpv"), ("case1", "ampc", "nonlinear"),
         ("case2", "ampc", "nonlinear"), ("case3", "ampc", "nonlinear"), ("case3", "mpc", "nonlinear"),
         ("case4", "ampc", "nonlinear"), ("case5", "ampc", "nonlinear"), ("case6", "ampc", "nonlinear")]
+#: The paper's cases with every shipped controller (autopilot.control): AMPC, MPC and the LQR baseline.
+CASES = ("case1", "case2", "case3", "case4", "case5", "case6")
+CONTROLLERS = ("ampc", "mpc", "lqr")
+RUNS += [(c, k, "nonlinear") for c in CASES for k in CONTROLLERS if (c, k, "nonlinear") not in RUNS]
 
 
 @dataclass
@@ -246,6 +250,20 @@ def write_report(suites: list[Suite], docs: Path, command: str) -> Path:
             lines.append(f"| {k[0]} {k[1]} {k[2]} | {st} | {m['altitude_loss_m']:.3f} | {m['max_abs_vy_m_s']:.3f} | "
                          f"{m['max_abs_vz_m_s']:.3f} | {m['recovered']} | {m['qp_failures']} | "
                          f"{m['solve_ms']['median']:.3f} | {m['solve_ms']['p99']:.3f} |")
+        lines += ["", "### Every shipped controller on the paper's cases", "",
+                  "The adaptive LPV-MPC (AMPC), the conventional MPC (model fixed at rho = 1) and the gain-scheduled "
+                  "LQR baseline (autopilot/lqr.py: the same model at the failure trim, Table 4's Q and R on an "
+                  "infinite horizon, the same eq. (15) references and eq. (14) clipping, no constraint in the gain), "
+                  "each selected with `--controller` (docs/controllers.md).", "",
+                  "| case | controller | RMSE sum | peak power % (motor) | max abs Vy m/s | altitude loss m | settle s "
+                  "| recovered |", "|---|---|---|---|---|---|---|---|"]
+        for c in CASES:
+            for k in CONTROLLERS:
+                m = s.metrics[(c, k, "nonlinear")]
+                st = "-" if m["settle_time_s"] is None else f"{m['settle_time_s']:.2f}"
+                lines.append(f"| {c} | {k.upper()} | {m['rmse']['sum']:.4f} | {m['peak_motor_power_pct']:.1f} "
+                             f"({TAGS[m['peak_power_motor'] - 1]}) | {m['max_abs_vy_m_s']:.3f} | "
+                             f"{m['altitude_loss_m']:.3f} | {st} | {m['recovered']} |")
         lines += ["", "### The paper's claims", "", "| claim | holds | evidence |", "|---|---|---|"]
         for claim, ok, ev in _claims(s):
             lines.append(f"| {claim} | {'holds' if ok else '**does not hold**'} | {ev} |")

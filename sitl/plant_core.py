@@ -22,73 +22,25 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 
 from evtol.airframe import Airframe
 from evtol.dynamics import (
-    P_G,
-    P_UCAP,
     gear_loads,
     ground_state,
     hover_state,
     input_limit,
     pack_params,
-    plant_derivative,
-    rk4_step,
 )
-from evtol.frames import ROTOR_SPEED, S_N1, X_ROTOR, all_finite, design_to_plant, plant_to_design, quat_to_dcm
+from evtol.frames import ROTOR_SPEED, S_N1, X_ROTOR, all_finite, design_to_plant, plant_to_design
 from evtol.lpv import LPVFamily, build_family, rho_from_speed
-from evtol.messages import N_ROTORS, EscFlags, EscTelemetry
+from evtol.messages import N_ROTORS, EscTelemetry
 from sitl.esc import MotorFailure, available_power_W
+
+# The compiled step, each kernel beside its numpy reference: sitl/plant_kernel.py (re-exported names).
+from sitl.plant_kernel import FLAG_POWER_LIMIT, FLAG_TORQUE_LIMIT, esc_limits, specific_force_B, step_kernel  # noqa: F401
 
 _new_object = object.__new__
 _object_setattr = object.__setattr__
-
-FLAG_POWER_LIMIT = int(EscFlags.POWER_LIMIT)  # module constants: numba reads them at compile time
-FLAG_TORQUE_LIMIT = int(EscFlags.TORQUE_LIMIT)
-
-
-@njit(cache=True)
-def specific_force_B(s: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """What an accelerometer at the CG measures, body frame FRD, m/s^2: vdot_B + w x v_B - R^T g.
-
-    s (19,) plant state, u (6,) applied inputs rad/s^2, p packed parameters. Shape (3,).
-    """
-    sd = plant_derivative(s, u, p)
-    R = quat_to_dcm(s[6:10])
-    vx, vy, vz = s[3], s[4], s[5]
-    wx, wy, wz = s[10], s[11], s[12]
-    g = p[P_G]
-    out = np.empty(3)
-    out[0] = sd[3] + (wy * vz - wz * vy) - R[2, 0] * g
-    out[1] = sd[4] + (wz * vx - wx * vz) - R[2, 1] * g
-    out[2] = sd[5] + (wx * vy - wy * vx) - R[2, 2] * g
-    return out
-
-
-@njit(cache=True)
-def _esc_limits(u_cmd, n, p_avail_W, p):
-    """What the six ESCs do with commands u_cmd (6,) at rotor speeds n (6,): (u_max (6,) of eq. 14, the
-    applied u (6,) = u_cmd clipped to [0, u_max], limit flags (6,): FLAG_POWER_LIMIT where the command
-    exceeded a power-limited u_max, FLAG_TORQUE_LIMIT where it exceeded the torque cap)."""
-    umax = input_limit(n, p_avail_W, p)
-    u_applied = np.empty(6)
-    flags = np.zeros(6, dtype=np.int64)
-    ucap = p[P_UCAP]
-    for i in range(6):
-        u_applied[i] = min(max(u_cmd[i], 0.0), umax[i])
-        if u_cmd[i] > umax[i]:
-            flags[i] = FLAG_POWER_LIMIT if umax[i] < ucap else FLAG_TORQUE_LIMIT
-    return umax, u_applied, flags
-
-
-@njit(cache=True)
-def _step_kernel(s, u_cmd, p_avail_W, p, dt):
-    """One plant step in one compiled call: (s after dt, u_max (6,) and applied u (6,) at the start of
-    the step, limit flags (6,), specific force (3,) at the new state with the applied u)."""
-    umax, u_applied, flags = _esc_limits(u_cmd, s[S_N1:S_N1 + 6], p_avail_W, p)
-    s_new = rk4_step(s, u_cmd, p_avail_W, p, dt)
-    return s_new, umax, u_applied, flags, specific_force_B(s_new, u_applied, p)
 
 
 @dataclass(frozen=True)
@@ -303,7 +255,7 @@ class NonlinearPlant:
         u_cmd = self._accept(u_cmd)
         p_avail = self._available()
         self._n_at_apply = self.s[ROTOR_SPEED].copy()
-        s_new, self._u_max_at_apply, self._c.u_applied, self._c.flags, sf_B = _step_kernel(
+        s_new, self._u_max_at_apply, self._c.u_applied, self._c.flags, sf_B = step_kernel(
             self.s, u_cmd, p_avail, self.p, self.config.dt_s
         )
         self.s = s_new
@@ -357,7 +309,7 @@ class LpvPlant(NonlinearPlant):
         n = self.x[X_ROTOR]
         self._n_at_apply = n.copy()
         p_avail = self._available()
-        self._u_max_at_apply, u, self._c.flags = _esc_limits(u_cmd, n, p_avail, self.p)
+        self._u_max_at_apply, u, self._c.flags = esc_limits(u_cmd, n, p_avail, self.p)
         self._c.u_applied = u
         rho, _ = rho_from_speed(float(n[self.motor - 1]), self.af.hover_speed_rad_s)
         m = self.family.evaluate(rho)

@@ -1,25 +1,15 @@
-"""The plant core's fused step (one compiled call per step) and its cached available power are the
-same arithmetic as the separate functions they replace: bit-identical states, limits and flags."""
+"""The plant core's fused step (one compiled call per step, sitl/plant_kernel.py) and its cached available power
+are the same arithmetic as the separate functions they replace (the kernel's numpy reference): bit-identical
+states, limits and flags."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from evtol.airframe import load_airframe
-from evtol.dynamics import P_UCAP, esc_apply, input_limit, rk4_step
-from evtol.frames import ROTOR_SPEED
 from sitl.esc import MotorFailure, available_power_W
-from sitl.plant_core import FLAG_POWER_LIMIT, FLAG_TORQUE_LIMIT, NonlinearPlant, PlantConfig, specific_force_B
-
-
-def _flags(u_cmd: np.ndarray, n: np.ndarray, p_avail: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """The limit flags in numpy (the plant's implementation before it was compiled): the reference."""
-    umax = input_limit(n, p_avail, p)
-    out = np.zeros(6, dtype=int)
-    limited = u_cmd > umax
-    out[limited & (umax < p[P_UCAP])] |= FLAG_POWER_LIMIT
-    out[limited & (umax >= p[P_UCAP])] |= FLAG_TORQUE_LIMIT
-    return out
+from sitl.plant_core import NonlinearPlant, PlantConfig, specific_force_B
+from sitl.plant_kernel import step_reference
 
 
 def test_fused_step_and_cached_power_equal_the_separate_functions_bit_for_bit():
@@ -40,16 +30,13 @@ def test_fused_step_and_cached_power_equal_the_separate_functions_bit_for_bit():
         u = af.hover_input_rad_s2 * (1.0 + 0.6 * rng.standard_normal(6))
         p_avail = available_power_W(af, failures, k * cfg.dt_s)
         assert np.array_equal(pl.available_power_W(), p_avail), k
-        u_applied = esc_apply(u, s[ROTOR_SPEED], p_avail, pl.p)
-        flags = _flags(u, s[ROTOR_SPEED], p_avail, pl.p)
-        u_max = input_limit(s[ROTOR_SPEED], p_avail, pl.p)
-        s = rk4_step(s, u, p_avail, pl.p, cfg.dt_s)
+        s, u_max, u_applied, flags, sf_B = step_reference(s, u, p_avail, pl.p, cfg.dt_s)
         pl.step(u)
         n, u_max_got, u_applied_got = pl.applied()
         assert np.array_equal(pl.s, s), k
         assert np.array_equal(u_applied_got, u_applied) and np.array_equal(u_max_got, u_max), k
         assert np.array_equal(pl.telemetry().flags, flags), k
-        assert np.array_equal(pl.specific_force_B(), specific_force_B(s, u_applied, pl.p)), k
+        assert np.array_equal(pl.specific_force_B(), sf_B), k
         limited += int(np.any(flags))
     assert limited > 10  # the limits and flags were exercised
 
