@@ -68,7 +68,7 @@ from autopilot.phases import (
 )
 from autopilot.vehicle_api import FlightMode
 from evtol.airframe import Airframe
-from evtol.frames import N_DESIGN_STATES, X_DX, X_DY, X_DZ, X_ROTOR, X_VZ, X_YAW, all_finite
+from evtol.frames import N_DESIGN_STATES, X_DX, X_DY, X_DZ, X_ROTOR, X_VZ, X_YAW, all_finite, all_finite2
 from evtol.messages import HEALTHY, N_ROTORS, FailureStatus, FlightEvent, Severity
 
 # The vocabulary (phases, config, outputs, the profile) is autopilot.phases; re-exported here.
@@ -300,7 +300,7 @@ class Commander:
         self.counters.updates += 1
         if (held is not None and status is self._status and self._prev_valid and type(x) is np.ndarray
                 and type(u_prev) is np.ndarray and x.shape == (N_DESIGN_STATES,) and u_prev.shape == (N_ROTORS,)
-                and x.dtype == np.float64 and u_prev.dtype == np.float64 and all_finite(x) and all_finite(u_prev)):
+                and x.dtype == np.float64 and u_prev.dtype == np.float64 and all_finite2(x, u_prev)):
             # Steady hover hold (the same phase, status and hold point as on the last step, the profile at
             # rest on its target): everything the full path below would do comes down to remembering the
             # measurement and the command, and its output equals the last one.

@@ -185,3 +185,15 @@ def all_finite(a: np.ndarray) -> bool:
         if not np.isfinite(a[i]):
             return False
     return True
+
+
+@njit(cache=True)
+def all_finite2(a: np.ndarray, b: np.ndarray) -> bool:
+    """``all_finite(a) and all_finite(b)`` in one compiled call (each call from Python costs its dispatch)."""
+    for i in range(a.shape[0]):
+        if not np.isfinite(a[i]):
+            return False
+    for i in range(b.shape[0]):
+        if not np.isfinite(b[i]):
+            return False
+    return True

@@ -143,10 +143,10 @@ def run_closed_loop(
     wall0 = perf()
     step = core.step
     for k in range(K + 1):
-        x_true = pl.design_state()
+        x = pl.design_state()
+        X[k] = x  # the true state is recorded; the flight core gets the rotor speeds as the ESCs report them
         esc = pl.telemetry()
-        x = x_true.copy()
-        x[X_ROTOR] = esc.rotor_speed_rad_s  # measured as the ESCs report them (the same values without noise)
+        x[X_ROTOR] = esc.rotor_speed_rad_s  # (the same values without noise)
         t0 = perf()
         out = step(k * dt, x, esc)
         t1 = perf()
@@ -155,9 +155,7 @@ def run_closed_loop(
         ctrl: ControlOutput | None = out.control
         if ctrl is not None and (ctrl.solved or ctrl.qp_status not in ("plan",)):
             solve_s.append(t1 - t0)
-        X[k] = x_true
         U[k] = out.u
-        UMT[k] = pl.input_limit()
         if ctrl is not None:
             UMC[k] = ctrl.u_max if ctrl.u_max is not None else out.u_max
             RHO[k] = ctrl.rho
@@ -168,9 +166,11 @@ def run_closed_loop(
             REF[k] = nan4
         if k < K:
             pl.step(out.u)
-            n_apply, _, u_applied = pl.applied()
+            n_apply, u_max_true, u_applied = pl.applied()  # at the step's start: the true u_max then
+            UMT[k] = u_max_true
             P[k] = 100.0 * Ip * u_applied * n_apply / ph
         else:
+            UMT[k] = pl.input_limit()
             P[k] = P[k - 1] if k > 0 else 100.0
     wall = perf() - wall0
     c = core.counters

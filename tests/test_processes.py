@@ -228,3 +228,49 @@ def test_free_running_plant_counts_every_command_and_holds_on_a_miss(tmp_path):
     assert 6 * (steps - misses) <= used <= 6 * steps
     assert link["commands_late"] <= 6 * misses + 6  # only a missed step's frames can come late
     assert link["wall_s"] == pytest.approx(1.5, abs=0.5)  # paced at 1 kHz of wall clock
+
+
+def test_hil_sensor_is_sent_only_to_a_hil_client_that_asks_for_it(tmp_path):
+    """The plant sends ODOMETRY every step and HIL_SENSOR only after MAV_CMD_SET_MESSAGE_INTERVAL (our
+    autopilot flies on ODOMETRY and never asks); -1 turns it off again."""
+    from evtol.wire import hil
+    from evtol.wire.can_tcp import TcpCanBus
+
+    mav = mavutil.mavlink
+    with stack() as st:
+        plant = st.plant("--air-start", "20", "--duration", "4", "--no-lockstep", log=tmp_path / "plant.log")
+        link = bus = None
+        deadline = time.monotonic() + 60
+        while link is None and time.monotonic() < deadline:
+            try:
+                link = hil.connect("127.0.0.1", st.hil_port, 1, hil.AUTOPILOT_COMPID)
+            except OSError:
+                time.sleep(0.1)
+        assert link is not None
+        bus = TcpCanBus(f"127.0.0.1:{st.can_port}")
+        try:
+            def count(seconds: float) -> dict:
+                seen: dict = {}
+                end = time.monotonic() + seconds
+                while time.monotonic() < end:
+                    for m in link.poll(0.05):
+                        seen[m.get_type()] = seen.get(m.get_type(), 0) + 1
+                    bus.recv_batch(0.0)
+                return seen
+
+            before = count(0.4)
+            assert before.get("ODOMETRY", 0) > 50 and before.get("HIL_SENSOR", 0) == 0, before
+            link.send(mav.MAVLink_command_long_message(1, hil.PLANT_COMPID, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                       mav.MAVLINK_MSG_ID_HIL_SENSOR, 10_000, 0, 0, 0, 0, 0))
+            asked = count(0.6)
+            assert asked.get("COMMAND_ACK", 0) == 1
+            ratio = asked.get("HIL_SENSOR", 0) / asked["ODOMETRY"]
+            assert 0.05 < ratio < 0.15, asked  # every 10 steps
+            link.send(mav.MAVLink_command_long_message(1, hil.PLANT_COMPID, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                       mav.MAVLINK_MSG_ID_HIL_SENSOR, -1, 0, 0, 0, 0, 0))
+            count(0.1)
+            assert count(0.3).get("HIL_SENSOR", 0) == 0
+        finally:
+            link.close()
+            bus.shutdown()
+        assert plant.poll() is None  # still waiting for its client to come back; the stack stops it

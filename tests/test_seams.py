@@ -79,17 +79,18 @@ def test_a_bad_controller_exits_2_with_one_line_in_every_entry_point():
         assert len(r.stderr.strip().splitlines()) == 1 and "nope" in r.stderr, (argv, r.stderr)
 
 
-def test_the_example_controller_flies_case3_over_the_two_processes_as_in_process(tmp_path):
-    """python -m autopilot --controller examples.my_controller:MyController with the plant in lockstep: the
-    same trajectory as the in-process run with the fault detector (the links' float32 rounding apart)."""
+@pytest.mark.parametrize("spec", [EXAMPLE, "lqr"])
+def test_a_user_controller_and_the_lqr_fly_case3_over_the_two_processes_as_in_process(tmp_path, spec):
+    """python -m autopilot --controller SPEC with the plant in lockstep: the same trajectory as the in-process
+    run with the fault detector (the links' float32 rounding apart)."""
     metrics_path = tmp_path / "m.json"
     with stack() as st:
         plant = st.plant("--case", "case3", "--duration", "6", "--speed-factor", "max",
                          "--metrics-json", str(metrics_path), log=tmp_path / "plant.log")
-        st.autopilot("--reconnect-timeout", "2", "--controller", EXAMPLE, log=tmp_path / "ap.log")
+        st.autopilot("--reconnect-timeout", "2", "--controller", spec, log=tmp_path / "ap.log")
         assert wait(plant, 300) == 0, (tmp_path / "ap.log").read_text()[-2000:]
     m = json.loads(metrics_path.read_text())
-    _, ref = run_case("case3", EXAMPLE, duration_s=6.0, detector=True)
+    _, ref = run_case("case3", spec, duration_s=6.0, detector=True)
     assert m["link"]["commands_lost"] == 0
     for ch in ("vy_m_s", "vz_m_s", "pitch_rate_deg_s", "yaw_rate_deg_s", "sum"):
         assert m["rmse"][ch] == pytest.approx(ref["rmse"][ch], rel=1e-3), ch
