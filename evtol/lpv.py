@@ -21,7 +21,7 @@ from numba import njit
 from evtol.airframe import Airframe
 from evtol.dynamics import pack_params
 from evtol.linearize import discretize_zoh, jacobians
-from evtol.messages import N_ROTORS
+from evtol.messages import N_ROTORS, STEP_S
 from evtol.trim import trim
 
 RHO_MIN = 1.0
@@ -124,7 +124,7 @@ class LPVFamily:
         return (1.0 - w) * self.x0[i] + w * self.x0[i + 1], (1.0 - w) * self.u0[i] + w * self.u0[i + 1]
 
 
-def build_family(af: Airframe, motor: int, dt_s: float = 1e-3, rho_grid=RHO_GRID) -> LPVFamily:
+def build_family(af: Airframe, motor: int, dt_s: float = STEP_S, rho_grid=RHO_GRID) -> LPVFamily:
     """Trim, linearize and discretize (ZOH, dt_s) at every rho of the grid for failed motor 1..6."""
     if not 1 <= motor <= N_ROTORS:
         raise ValueError(f"motor must be 1..{N_ROTORS}, got {motor}")
@@ -153,6 +153,6 @@ def build_family(af: Airframe, motor: int, dt_s: float = 1e-3, rho_grid=RHO_GRID
     )
 
 
-def build_all_families(af: Airframe, dt_s: float = 1e-3) -> dict[int, LPVFamily]:
+def build_all_families(af: Airframe, dt_s: float = STEP_S) -> dict[int, LPVFamily]:
     """Families for every motor 1..6, keyed by motor number."""
     return {m: build_family(af, m, dt_s) for m in range(1, N_ROTORS + 1)}

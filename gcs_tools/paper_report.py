@@ -215,6 +215,13 @@ def _discussion(suites: list[Suite]) -> list[str]:
         "and why the mid-left failure (cases 4, 5) shows some yaw where the paper shows none. A quasi-steady "
         "drag-torque yaw (`effects.torque_reaction = 0`) leaves yaw with far less authority on this horizon and "
         "case 3 then does not settle within 20 s.",
+        "- **The LQR baseline is not worse on our plant.** With the same model at the failure trim, the same "
+        "weights and the same references, the infinite-horizon LQR settles in about a third of the MPC's time and "
+        "with a lower RMSE sum in most cases (tables above), although its gain knows nothing of the input limits "
+        "and is clipped: with Table 4's rate weights both saturate the motors at the 200% cap, and the 20-step "
+        "(20 ms) horizon rather than the constraints seems to be what holds the MPC back here (not yet tested by "
+        "varying MPC_N). The paper compares AMPC only with "
+        "MPC; on its plant and tuning the ranking may differ.",
         "- **The schedule is capped at the failure's equilibrium** (docs/controller.md): without it our runs drift "
         "along the continuum of trims; the paper does not discuss it.",
         "",

@@ -18,11 +18,11 @@ from evtol.airframe import AirframeError, load_airframe
 from evtol.cli import CliError, Parser, fraction, motor_number, positive_seconds, run_cli
 from evtol.dynamics import hover_state, pack_params, simulate_hold
 from evtol.frames import S_N1, X_PITCH, X_ROLL, X_YAW, plant_to_design
-from evtol.messages import N_ROTORS
+from evtol.messages import N_ROTORS, STEP_S
 from evtol.trim import failed_rotor_speed
 from sitl.esc import MotorFailure, available_power_W
 
-DT_S = 1e-3
+DT_S = STEP_S  # the 1 ms step (evtol.messages)
 MAX_DURATION_S = 600.0
 
 

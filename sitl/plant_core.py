@@ -33,7 +33,7 @@ from evtol.dynamics import (
 )
 from evtol.frames import ROTOR_SPEED, S_N1, X_ROTOR, all_finite, design_to_plant, plant_to_design
 from evtol.lpv import LPVFamily, build_family, rho_from_speed
-from evtol.messages import N_ROTORS, EscTelemetry
+from evtol.messages import N_ROTORS, STEP_S, EscTelemetry
 from sitl.esc import MotorFailure, available_power_W
 
 # The compiled step, each kernel beside its numpy reference: sitl/plant_kernel.py (re-exported names).
@@ -54,7 +54,7 @@ class PlantConfig:
     """
 
     airframe: Airframe
-    dt_s: float = 1e-3
+    dt_s: float = STEP_S
     failures: tuple[MotorFailure, ...] = ()
     pitch_rate_rad_s: float = 0.0
     roll_rate_rad_s: float = 0.0
