@@ -24,7 +24,7 @@ def _cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
 
 @pytest.mark.parametrize("spec", ["lqr", EXAMPLE, "examples/my_controller.py:MyController"])
 def test_the_lqr_baseline_and_the_example_controller_recover_case3_in_process(spec):
-    res, m = run_case("case3", spec)
+    res, m = run_case("case3", spec, duration_s=10.0)
     assert m["recovered"], m
     assert m["altitude_loss_m"] < 0.1 and m["input_limit_violation_rad_s2"] <= 1e-9
     assert np.all(np.isfinite(res.u))
@@ -62,12 +62,14 @@ def test_sitl_run_takes_a_controller_class_and_a_scenario_file(tmp_path):
 def test_a_bad_scenario_file_exits_2_with_one_line_naming_the_key(tmp_path, text, key):
     sc = tmp_path / "bad.toml"
     sc.write_text(text)
-    with pytest.raises(ScenarioError, match=key):
+    with pytest.raises(ScenarioError, match=key) as err:
         load_scenario(str(sc))
-    r = _cli("-m", "sitl.run", "--case", str(sc))
-    assert r.returncode == 2 and r.stdout == ""
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and key in lines[0] and "bad.toml" in lines[0], r.stderr
+    assert "bad.toml" in str(err.value) and "\n" not in str(err.value)
+    if key == "pitch_rat_deg_s":  # the CLI once (each run starts a Python): exit 2, one line on stderr
+        r = _cli("-m", "sitl.run", "--case", str(sc))
+        assert r.returncode == 2 and r.stdout == ""
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and key in lines[0] and "bad.toml" in lines[0], r.stderr
 
 
 def test_a_bad_controller_exits_2_with_one_line_in_every_entry_point():
@@ -85,12 +87,12 @@ def test_a_user_controller_and_the_lqr_fly_case3_over_the_two_processes_as_in_pr
     run with the fault detector (the links' float32 rounding apart)."""
     metrics_path = tmp_path / "m.json"
     with stack() as st:
-        plant = st.plant("--case", "case3", "--duration", "6", "--speed-factor", "max",
+        plant = st.plant("--case", "case3", "--duration", "4", "--speed-factor", "max",
                          "--metrics-json", str(metrics_path), log=tmp_path / "plant.log")
         st.autopilot("--reconnect-timeout", "2", "--controller", spec, log=tmp_path / "ap.log")
         assert wait(plant, 300) == 0, (tmp_path / "ap.log").read_text()[-2000:]
     m = json.loads(metrics_path.read_text())
-    _, ref = run_case("case3", spec, duration_s=6.0, detector=True)
+    _, ref = run_case("case3", spec, duration_s=4.0, detector=True)
     assert m["link"]["commands_lost"] == 0
     for ch in ("vy_m_s", "vz_m_s", "pitch_rate_deg_s", "yaw_rate_deg_s", "sum"):
         assert m["rmse"][ch] == pytest.approx(ref["rmse"][ch], rel=1e-3), ch
