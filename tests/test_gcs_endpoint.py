@@ -10,6 +10,7 @@ import contextlib
 import math
 import socket
 import struct
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 
@@ -754,3 +755,52 @@ def test_default_config_uses_px4_sitl_ports() -> None:
     ports = {lk.name: (lk.bind_port, lk.remote_port) for lk in cfg.links}
     assert ports == {"gcs": (18570, 14550), "api": (14580, 14540)}
     assert (cfg.system_id, cfg.component_id) == (1, 1)
+
+
+def test_what_qgroundcontrol_asks_on_connecting_is_answered_without_text_to_the_pilot(rig: Rig) -> None:
+    """QGroundControl's connect conversation, in its order: heartbeat as a GCS, PROTOCOL_VERSION (both
+    ways), AUTOPILOT_VERSION, COMPONENT_METADATA / COMPONENT_INFORMATION, HOME_POSITION, SYSTEM_TIME, the
+    three mission lists, the parameters. Each is answered as current PX4 answers it (UNSUPPORTED for what
+    this vehicle does not serve), and none puts a STATUSTEXT in front of the pilot."""
+    since = rig.mark()
+    rig.gcs.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+    # PROTOCOL_VERSION (300) is deprecated and not in pymavlink's definitions: UNSUPPORTED both ways, as current
+    # PX4 answers; QGroundControl then speaks MAVLink 2 because AUTOPILOT_VERSION advertises it (below).
+    rig.command(mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION, 1)
+    rig.ack_for(mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION, since, mavlink.MAV_RESULT_UNSUPPORTED)
+    since_pv = rig.mark()
+    rig.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 300)
+    rig.ack_for(mavlink.MAV_CMD_REQUEST_MESSAGE, since_pv, mavlink.MAV_RESULT_UNSUPPORTED)
+    rig.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    caps = rig.expect("AUTOPILOT_VERSION", since=since_pv).capabilities
+    assert caps & mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    for msg_id in (397, 395):  # COMPONENT_METADATA, COMPONENT_INFORMATION (ids: not in pymavlink 2.4.50)
+        mark = rig.mark()
+        rig.command(mavlink.MAV_CMD_REQUEST_MESSAGE, msg_id)
+        rig.ack_for(mavlink.MAV_CMD_REQUEST_MESSAGE, mark, mavlink.MAV_RESULT_UNSUPPORTED)
+    mark = rig.mark()
+    rig.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+    rig.expect("HOME_POSITION", since=mark)
+    mark = rig.mark()
+    rig.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME)
+    rig.ack_for(mavlink.MAV_CMD_REQUEST_MESSAGE, mark, mavlink.MAV_RESULT_ACCEPTED)
+    st = rig.expect("SYSTEM_TIME", since=mark)
+    assert abs(st.time_unix_usec / 1e6 - time.time()) < 60 and st.time_boot_ms == rig.vehicle.tel.time_usec // 1000
+    mark = rig.mark()
+    rig.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 12345)  # a message the vehicle does not have: DENIED, once
+    rig.step(20)
+    assert [a.result for a in rig.acks(mavlink.MAV_CMD_REQUEST_MESSAGE, mark)] == [mavlink.MAV_RESULT_DENIED]
+    for mission_type in (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_FENCE,
+                         mavlink.MAV_MISSION_TYPE_RALLY):
+        rig.gcs.mav.mission_request_list_send(1, 1, mission_type)
+        rig.expect("MISSION_COUNT", lambda m, t=mission_type: m.mission_type == t, mark)
+    rig.gcs.mav.param_request_list_send(1, 1)
+    rig.expect("PARAM_VALUE", lambda m: m.param_index == m.param_count - 1, mark, steps=MAX_STEPS * 4)
+    assert rig.texts(since) == []
+
+
+def test_system_time_streams_at_1_hz(rig: Rig) -> None:
+    since = rig.mark()
+    rig.step(400, dt=0.01)  # 4 s of sim time
+    n = len(rig.collect("SYSTEM_TIME", since))
+    assert 3 <= n <= 5

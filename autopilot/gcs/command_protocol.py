@@ -133,6 +133,7 @@ class CommandProtocol:
             mavlink.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
             mavlink.MAV_CMD_INJECT_FAILURE: self._cmd_inject_failure,
             mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_request_capabilities,
+            mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION: self._cmd_request_protocol_version,
         }
 
     def register(self, command: int, handler: CommandHandler) -> None:
@@ -323,3 +324,9 @@ class CommandProtocol:
 
     def _cmd_request_capabilities(self, lk: UdpLink, cmd: Command) -> CommandReply:
         return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), [autopilot_version_message(self._cfg)]
+
+    def _cmd_request_protocol_version(self, lk: UdpLink, cmd: Command) -> CommandReply:
+        """MAV_CMD_REQUEST_PROTOCOL_VERSION: UNSUPPORTED, without text. The PROTOCOL_VERSION message (300) is
+        deprecated and gone from the MAVLink definitions pymavlink 2.4.50 carries, and PX4 no longer answers
+        it; QGroundControl then takes MAVLink 2 from AUTOPILOT_VERSION's capability bits (docs/clients.md)."""
+        return final(mavlink.MAV_RESULT_UNSUPPORTED)

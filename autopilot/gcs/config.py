@@ -89,6 +89,7 @@ class GcsStats:
     commands_received: int = 0
     commands_ignored_other_target: int = 0
     commands_unsupported: int = 0
+    messages_not_available: int = 0  # REQUEST_MESSAGE for a message the vehicle does not have (DENIED, no text)
     duplicate_commands: int = 0
     pending_timeouts: int = 0
     late_completions: int = 0

@@ -23,6 +23,7 @@ from __future__ import annotations
 import copy
 import logging
 import math
+import time
 from collections.abc import Callable, Hashable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -47,6 +48,9 @@ from autopilot.vehicle_api import CommandOutcome, VehicleAPI, VehicleTelemetry
 _log = logging.getLogger("autopilot.gcs")
 
 _STATUS_POLL_US = 20_000  # telemetry is read at least every 20 ms sim time to report state changes
+#: Messages a ground station asks for on connecting that this vehicle does not serve (ids: pymavlink 2.4.50
+#: has no definitions for them): PROTOCOL_VERSION 300, COMPONENT_INFORMATION 395, COMPONENT_METADATA 397.
+_NOT_SERVED = frozenset((300, 395, 397))
 _REQUIRED_PARAMS = STREAM_RATE_PARAMS + ("SYS_FAILURE_EN", "SYS_FAIL_PWR", "MIS_TAKEOFF_ALT", "HOME_ALT_M")
 
 
@@ -317,7 +321,7 @@ class GcsEndpoint:
         s = self._streams[msg_id]
         count = (self._esc_count + 1) & 0xFFFF if s.counts_esc else self._esc_count
         inputs = StreamInputs(self._stats.rx_messages, sum(self._stats.seq_gaps.values()), self._stats.rx_bad_data,
-                              count)
+                              count, time.time_ns() // 1000)
         msgs = s.build(tel, self._now_us, inputs)
         self._esc_count = count
         return msgs
@@ -409,4 +413,13 @@ class GcsEndpoint:
             if tel is None:
                 return final(mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "request message: no telemetry now")
             return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), self._build_stream(msg_id, tel)
-        return final(mavlink.MAV_RESULT_DENIED, f"request message: message {cmd.p[0]:g} not available")
+        if msg_id in _NOT_SERVED:
+            # PROTOCOL_VERSION (deprecated, not in pymavlink's definitions) and the component metadata (a
+            # general metadata file over MAVLink FTP) are not served: UNSUPPORTED, as the command protocol
+            # says for a feature the vehicle does not have, and no text to the pilot.
+            return final(mavlink.MAV_RESULT_UNSUPPORTED)
+        # A message the vehicle does not have: DENIED (the command is supported, its parameter is not), once,
+        # without a STATUSTEXT (a ground station asks for many messages on connecting; the pilot need not
+        # read about each one). Counted in GcsStats.messages_not_available.
+        self._stats.messages_not_available += 1
+        return final(mavlink.MAV_RESULT_DENIED)

@@ -7,7 +7,7 @@ Every builder is ``build(tel, now_us, inputs) -> list`` of pymavlink message obj
 state, reads a clock or sends: the endpoint schedules the streams of ``STREAMS`` at their rates on
 each link and sends what the builders return.
 
-Rates: HEARTBEAT at a fixed 1 Hz; every other stream at the rate of its ``GCS_RATE_*`` parameter
+Rates: HEARTBEAT and SYSTEM_TIME at a fixed 1 Hz; every other stream at the rate of its ``GCS_RATE_*`` parameter
 (``STREAM_RATE_PARAMS``; 0 disables), overridable per link by MAV_CMD_SET_MESSAGE_INTERVAL.
 """
 
@@ -92,12 +92,14 @@ class StreamInputs:
         rx_bad_data: undecodable packets (``GcsStats.rx_bad_data``).
         esc_count: the ``count`` field of this ESC_TELEMETRY message (the endpoint advances it by one
             for each message of a stream with ``StreamDef.counts_esc``, 16 bits, wrapping).
+        unix_time_us: the wall clock, us since the Unix epoch (SYSTEM_TIME.time_unix_usec); 0 = unknown.
     """
 
     rx_messages: int = 0
     rx_lost: int = 0
     rx_bad_data: int = 0
     esc_count: int = 0
+    unix_time_us: int = 0
 
 
 Builder = Callable[[VehicleTelemetry | None, int, StreamInputs], list]
@@ -112,6 +114,11 @@ def heartbeat(tel: VehicleTelemetry | None, now_us: int, inputs: StreamInputs | 
     base = mode.base_mode_flags | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
     return [mavlink.MAVLink_heartbeat_message(
         mavlink.MAV_TYPE_HEXAROTOR, mavlink.MAV_AUTOPILOT_PX4, base, mode.custom_mode, status, 3)]
+
+
+def system_time(tel: VehicleTelemetry, now_us: int, inputs: StreamInputs) -> list:
+    """SYSTEM_TIME: the wall clock (the endpoint's) and the vehicle's time since boot (simulated time)."""
+    return [mavlink.MAVLink_system_time_message(max(0, int(inputs.unix_time_us)), time_boot_ms(tel))]
 
 
 def sys_status(tel: VehicleTelemetry, now_us: int, inputs: StreamInputs) -> list:
@@ -272,5 +279,6 @@ STREAMS: tuple[StreamDef, ...] = (
     StreamDef(mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT, "GCS_RATE_ESC", 0.0, named_value_floats),
     StreamDef(mavlink.MAVLINK_MSG_ID_NAMED_VALUE_INT, "GCS_RATE_ESC", 0.0, named_value_ints),
     StreamDef(mavlink.MAVLINK_MSG_ID_HOME_POSITION, "GCS_RATE_HOME", 0.0, home_position),
+    StreamDef(mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, None, 1.0, system_time),
 )
 """Every stream, in the order the messages of one poll are sent."""
