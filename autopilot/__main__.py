@@ -21,11 +21,13 @@ import sys
 
 from autopilot import tunables
 from autopilot.app import Autopilot, AutopilotOptions
+from autopilot.battery import BatteryConfig
 from autopilot.config import PresetError, load_preset, preset_names
 from autopilot.control import CONTROLLER_HELP, ControllerContext, ControllerSpecError, implied_params, make_controller
 from autopilot.core import FlightCore
 from autopilot.detector import DetectorConfig, FaultDetector
 from autopilot.gcs import GcsConfig, GcsEndpoint, LinkConfig
+from autopilot.params import config_from_values
 from autopilot.vehicle import AutopilotVehicle
 from evtol.airframe import AirframeError, load_airframe
 from evtol.cli import CliError, Parser, add_busy_poll_option, run_cli
@@ -90,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     # Commands stay inside what the motor bus carries (the DBC's range of EscCommand.u_rad_s2).
     u_wire_max = MotorBusCodec().signal_range(EscCommand, "u_rad_s2")[1]
     core = FlightCore(af, controller, detector, tunables.commander_config(params.as_dict()),
-                      command_max_rad_s2=u_wire_max)
+                      command_max_rad_s2=u_wire_max,
+                      battery_config=config_from_values(BatteryConfig, params.as_dict()))
     app = Autopilot(core, opts)
     tunables.bind(core, params, args.controller, context)
     vehicle = AutopilotVehicle(app, params)

@@ -34,7 +34,7 @@ import numpy as np
 
 from autopilot.core import FlightCore
 from evtol.frames import plant_to_design
-from evtol.messages import N_ROTORS, STEP_S, STEP_US, EscTelemetry, FlightEvent
+from evtol.messages import N_ROTORS, STEP_S, STEP_US, EscElectricalReport, EscTelemetry, FlightEvent
 from evtol.wire import hil
 from evtol.wire.busy_poll import DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
 from evtol.wire.busy_poll import BusyPoll
@@ -110,6 +110,7 @@ class Autopilot:
         self.can: TcpCanBus | None = None
         self._odom: dict[int, object] = {}
         self._status: dict[int, dict[int, EscStatus]] = {}
+        self._elec: dict[int, dict[int, EscElectrical]] = {}  # step -> ESC -> its supply frame (every 100 steps)
         self.now_s = 0.0
         self.electrical: dict[int, EscElectrical] = {}
         self.load_fraction = 0.0  # flight-core wall time per step / step period (an EMA)
@@ -146,6 +147,7 @@ class Autopilot:
         self.tracker.reset()
         self._odom.clear()
         self._status.clear()
+        self._elec.clear()
         self.link_state = LinkState.CONNECTED
         self._lost_since = None
         self.log("connected to the plant")
@@ -226,6 +228,7 @@ class Autopilot:
                 self._status.setdefault(d.step, {})[d.esc] = d
             elif isinstance(d, EscElectrical):
                 self.electrical[d.esc] = d
+                self._elec.setdefault(d.step, {})[d.esc] = d
 
     def _ready_step(self) -> tuple[int, object, dict[int, EscStatus]] | None:
         """The newest step with its ODOMETRY and all six statuses; older entries are dropped."""
@@ -266,7 +269,17 @@ class Autopilot:
         report = EscTelemetry(k, n, np.array([e.power_W for e in esc]), np.array([e.flags for e in esc]))
         self.now_s = t_s
         x = plant_to_design(hil.plant_state_from_odometry(odom, n))
-        out = self.core.step(t_s, x, report)
+        electrical = None
+        if self._elec:
+            frames = self._elec.pop(k, None)
+            for j in [j for j in self._elec if j < k]:  # incomplete or older sets are dropped
+                del self._elec[j]
+            if frames is not None and len(frames) == N_ROTORS:
+                el = [frames[i] for i in range(1, N_ROTORS + 1)]
+                electrical = EscElectricalReport(k, np.array([e.voltage_V for e in el]),
+                                                 np.array([e.current_A for e in el]),
+                                                 np.array([e.temperature_C for e in el]))
+        out = self.core.step(t_s, x, report, electrical)
         self._send(k, out.u)
         self._u_sent = out.u
         for ev in out.events:

@@ -11,11 +11,15 @@ Inputs (every 1 ms step):
     x     (18,) the measured Table 3 state (rotor speeds x13..x18 as the ESCs report them), or None
     esc   this step's ESC report (``evtol.messages.EscTelemetry``: speeds now, power and flags over the
           step that just ended), or None when none arrived
+    electrical  the ESCs' supply report when one came with this step (``EscElectricalReport``, 10 Hz),
+          else None: the battery monitor (autopilot.battery) counts charge and energy from it
 Outputs (``StepOutput``):
     u (6,) the six commands to send, rad/s^2: finite, >= 0, a controller's inside [0, u_max];
     the published ``FailureStatus`` and the detector's estimate; u_max (6,); the controller's
     ``ControlOutput`` (None while the commander flies a ground phase); the commander's output (phase,
-    mode, armed, landed state, hold point); the step's ``FlightEvent``s with their severity.
+    mode, armed, landed state, hold point); the battery as last estimated; the step's ``FlightEvent``s with
+    their severity. At the critical battery level (BAT_CRIT_THR) with COM_LOW_BAT_ACT 2 or 3 the core tells
+    the commander to land, as PX4's commander does.
 State: the components' own, plus the command sent last (the detector's and the commander's u_prev).
 
 The order within a step is fixed: detector (this report, the previous command) -> commander (phase,
@@ -37,12 +41,13 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numba import njit, types
 
-from autopilot.commander import Commander, CommanderConfig, CommanderOutput
+from autopilot.battery import UNKNOWN, BatteryConfig, BatteryLevel, BatteryMonitor, BatteryStatus
+from autopilot.commander import Commander, CommanderConfig, CommanderOutput, Phase
 from autopilot.control import Controller, ControlOutput
 from autopilot.scheduler import InputLimits
 from evtol.airframe import Airframe
 from evtol.frames import X_ROTOR
-from evtol.messages import HEALTHY, N_ROTORS, EscTelemetry, FailureStatus, FlightEvent
+from evtol.messages import HEALTHY, N_ROTORS, EscElectricalReport, EscTelemetry, FailureStatus, FlightEvent
 
 
 @runtime_checkable
@@ -84,6 +89,7 @@ class StepOutput:
     events: tuple[FlightEvent, ...]
     x: np.ndarray | None
     esc: EscTelemetry | None
+    battery: BatteryStatus = UNKNOWN
 
 
 @dataclass
@@ -99,6 +105,7 @@ class CoreCounters:
     commands_clipped: int = 0
     resets: int = 0
     air_starts: int = 0
+    battery_landings: int = 0
 
 
 _ANY_F64_VECTOR = types.Array(types.float64, 1, "A", readonly=True, aligned=False)
@@ -145,7 +152,8 @@ class FlightCore:
     """
 
     def __init__(self, airframe: Airframe, controller: Controller, status_source: StatusSource,
-                 commander_config: CommanderConfig | None = None, *, command_max_rad_s2: float = math.inf) -> None:
+                 commander_config: CommanderConfig | None = None, *, command_max_rad_s2: float = math.inf,
+                 battery_config: BatteryConfig | None = None) -> None:
         if not isinstance(controller, Controller):
             raise TypeError(f"controller must implement autopilot.control.Controller, got {type(controller).__name__}")
         if not isinstance(status_source, StatusSource):
@@ -157,6 +165,8 @@ class FlightCore:
         self.controller = controller
         self.status_source = status_source
         self.limits = InputLimits(airframe)
+        #: The battery monitor (autopilot.battery), fed by the electrical reports.
+        self.battery = BatteryMonitor(airframe, battery_config)
         self.counters = CoreCounters()
         self._commander_config = commander_config or CommanderConfig()
         self._command_max = np.full(N_ROTORS, float(command_max_rad_s2))
@@ -189,11 +199,13 @@ class FlightCore:
         self.counters.resets += 1
         self.controller.reset()
         self.status_source.reset()
+        self.battery.reset()
         self._start()
 
     # ---- the step -----------------------------------------------------------------------------------
-    def step(self, t_s: float, x: np.ndarray | None, esc: EscTelemetry | None) -> StepOutput:
-        """One step: (time, measured state, ESC report) -> StepOutput (module docstring)."""
+    def step(self, t_s: float, x: np.ndarray | None, esc: EscTelemetry | None,
+             electrical: EscElectricalReport | None = None) -> StepOutput:
+        """One step: (time, measured state, ESC report[, supply report]) -> StepOutput (module docstring)."""
         counters = self.counters
         counters.steps += 1
         self.t_s = t_s
@@ -208,6 +220,16 @@ class FlightCore:
                 # The first state looks like steady flight (the paper's air start): armed, hover hold there.
                 if cmd.start_in_air(t_s, x).accepted:
                     counters.air_starts += 1
+        if electrical is not None:
+            bat = self.battery
+            before = bat.status.level
+            bs = bat.update(t_s, electrical)
+            if bat.last_events:
+                events = [*(events or ()), *bat.last_events]
+            if (bs.level is BatteryLevel.CRITICAL and before is not BatteryLevel.CRITICAL and bat.config.lands
+                    and cmd.phase in (Phase.TAKEOFF, Phase.HOVER_HOLD)):
+                if cmd.land(t_s).accepted:
+                    counters.battery_landings += 1
         co = cmd.update(t_s, x, status, self._u_prev)
         if co.events:
             events = [*(events or ()), *co.events]
@@ -236,7 +258,8 @@ class FlightCore:
             counters.commands_clipped += 1
         self._u_prev = u_out
         out = _step_output(t_s=t_s, u=u_out, status=status, estimate=source.estimate, u_max=u_max, control=ctrl,
-                           commander=co, events=tuple(events) if events else (), x=x, esc=esc)
+                           commander=co, events=tuple(events) if events else (), x=x, esc=esc,
+                           battery=self.battery.status)
         self.last = out
         return out
 

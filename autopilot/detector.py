@@ -172,9 +172,11 @@ PARAMS = tunable_defs(DetectorConfig, "FD")
 
 
 def check_params(values: Mapping[str, float]) -> str | None:
-    """Cross-parameter rule for the parameter store (``autopilot.params.CrossCheck``): None when the FD_*
-    values make a valid DetectorConfig, else the one-line reason (e.g. FD_PROBE_MS >= FD_PROBE_S), so
-    that a PARAM_SET breaking a cross rule is refused instead of failing later in a subscriber."""
+    """FD_PROBE_MS must be shorter than FD_PROBE_S (unless FD_PROBE_S is 0), with every FD_* value valid.
+
+    The parameter store's cross-check (``autopilot.params.CrossCheck``): None when the FD_* values make a
+    valid DetectorConfig, else the one-line reason, so that a PARAM_SET breaking a cross rule is refused
+    instead of failing later in a subscriber."""
     try:
         DetectorConfig.from_params(values)
     except DetectorConfigError as exc:

@@ -11,6 +11,7 @@ and ``bind`` makes a PARAM_SET reach every component that uses the parameter:
   next step; the commander's climb lead follows RC_A16 and RC_TAU too;
 - TKO_*, LND_*, MIS_TAKEOFF_ALT: the commander's configuration, from the next step;
 - FD_*: the fault detector's configuration (latches and estimates kept);
+- BAT_LOW_THR, BAT_CRIT_THR, COM_LOW_BAT_ACT: the battery monitor's levels and action;
 - SYS_*, HOME_*, GCS_*: read by the endpoint and the vehicle view at every use.
 
 ``component_values(core)`` says which value each component is using now (the test that sets every
@@ -22,6 +23,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 from autopilot import detector as detector_mod
+from autopilot.battery import BatteryConfig
+from autopilot.battery import check_params as battery_check_params
 from autopilot.commander import CommanderConfig
 from autopilot.config import MPC_PARAM_DEFS
 from autopilot.control import ControllerContext, make_controller
@@ -47,12 +50,13 @@ CONTROLLER_GROUPS = ("MPC", "RC")
 def all_param_defs() -> tuple[ParamDef, ...]:
     """Every parameter, in wire (param_index) order."""
     return (*MPC_PARAM_DEFS, *tunable_defs(ReferenceConfig, "RC"), *ENDPOINT_PARAMS,
-            *tunable_defs(CommanderConfig, "TKO"), *detector_mod.PARAMS)
+            *tunable_defs(CommanderConfig, "TKO"), *detector_mod.PARAMS, *tunable_defs(BatteryConfig, "BAT"))
 
 
 def all_checks() -> tuple[CrossCheck, ...]:
-    """The cross-parameter rules (MPC_NC <= MPC_N; the detector's FD_PROBE_MS < FD_PROBE_S)."""
-    return (check_control_horizon, detector_mod.check_params)
+    """The cross-parameter rules (MPC_NC <= MPC_N; the detector's FD_PROBE_MS < FD_PROBE_S; BAT_CRIT_THR <
+    BAT_LOW_THR)."""
+    return (check_control_horizon, detector_mod.check_params, battery_check_params)
 
 
 def default_store() -> ParamStore:
@@ -79,6 +83,7 @@ def bind(core: FlightCore, store: ParamStore, controller_spec: str, context: Con
     the old value)."""
     commander_names = set(tunable_names(CommanderConfig)) | {"RC_A16", "RC_TAU"}
     detector_names = {d.name for d in detector_mod.PARAMS}
+    battery_names = set(tunable_names(BatteryConfig))
 
     def on_param(name: str, value: float) -> None:
         values = store.as_dict()
@@ -88,6 +93,8 @@ def bind(core: FlightCore, store: ParamStore, controller_spec: str, context: Con
             core.commander_config = commander_config(values)
         if name in detector_names and isinstance(core.status_source, FaultDetector):
             core.status_source.config = DetectorConfig.from_params(values)
+        if name in battery_names:
+            core.battery.config = config_from_values(BatteryConfig, values)
 
     store.subscribe(on_param)
 
@@ -103,4 +110,5 @@ def component_values(core: FlightCore) -> dict[str, dict[str, float]]:
     out["commander"] = {**config_values(cc), "RC_A16": -cc.vz_gain_1_s, "RC_TAU": cc.reference_tau_s}
     if isinstance(core.status_source, FaultDetector):
         out["detector"] = config_values(core.status_source.config)
+    out["battery"] = config_values(core.battery.config)
     return out

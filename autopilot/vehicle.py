@@ -121,6 +121,7 @@ class AutopilotVehicle:
             # Ready to arm: state measurements are coming from a connected plant.
             prearm_ok=bool(link.state.value == "connected"),
             mpc_references=refs,
+            **_battery_fields(step.battery),
         )
 
     # ---- commands ---------------------------------------------------------------------------------
@@ -152,3 +153,13 @@ class AutopilotVehicle:
         if not self.app.relay_failure(motor, failure_type, power, done):
             return CommandOutcome(mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "plant link down")
         return PendingCommand(token)
+
+
+def _battery_fields(b) -> dict:
+    """VehicleTelemetry's battery fields from the core's ``BatteryStatus`` (NaN until the first report)."""
+    known = b.remaining == b.remaining  # not NaN
+    return {"battery_voltage_V": float(b.voltage_V), "battery_current_A": float(b.current_A),
+            "battery_consumed_mAh": 1000.0 * float(b.charge_used_Ah), "battery_energy_J": 3600.0 * b.energy_used_Wh,
+            "battery_remaining": float(b.remaining), "battery_time_remaining_s": float(b.endurance_s),
+            "battery_temperature_degC": float(b.temperature_C),
+            "battery_charge_state": int(b.level) if known else 0}

@@ -227,6 +227,17 @@ class VehicleTelemetry:
     #: The MPC's references of eq. (15) for Table 3's x3..x6 (vertical speed m/s, pitch, roll and yaw
     #: rate rad/s), streamed as NAMED_VALUE_FLOAT REF_VZ, REF_Q, REF_P, REF_R; None when the MPC is idle.
     mpc_references: tuple[float, float, float, float] | None = None
+    #: The battery as the autopilot estimates it (autopilot.battery): pack voltage V and current A, charge
+    #: used mAh, energy used J, remaining fraction [0, 1], hover endurance left s, the hottest motor degC,
+    #: MAV_BATTERY_CHARGE_STATE (OK 1, LOW 2, CRITICAL 3). NaN / 0: not known yet (no supply report).
+    battery_voltage_V: float = math.nan
+    battery_current_A: float = math.nan
+    battery_consumed_mAh: float = 0.0
+    battery_energy_J: float = 0.0
+    battery_remaining: float = math.nan
+    battery_time_remaining_s: float = math.nan
+    battery_temperature_degC: float = math.nan
+    battery_charge_state: int = 0
 
     def __post_init__(self) -> None:
         if isinstance(self.time_usec, bool) or not isinstance(self.time_usec, int) or self.time_usec < 0:

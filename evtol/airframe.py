@@ -59,6 +59,14 @@ class Airframe:
     resistant_coefficient_1_rad: float = _p("rotors", "1/rad", 1e-9, 10.0, "K of eq. (12): ndot = -K n^2 + u")
     peak_power_ratio: float = _p("motors", "1", 0.1, 10.0, "healthy motor peak power / hover power")
     torque_cap_ratio: float = _p("motors", "1", 0.1, 10.0, "motor torque limit / hover torque")
+    motor_efficiency: float = _p("motors", "1", 0.1, 1.0, "motor and ESC efficiency: shaft power / electrical power")
+    battery_energy_Wh: float = _p("battery", "Wh", 1.0, 1e7, "pack energy from full to empty at open-circuit voltage")
+    battery_cells_series: int = _p("battery", "1", 1, 2000, "cells in series")
+    battery_cell_ocv_V: tuple[float, ...] = _p(
+        "battery", "V", 1.0, 5.0, "cell open-circuit voltage at state of charge 0, 0.1, ..., 1", (11,)
+    )
+    battery_resistance_ohm: float = _p("battery", "ohm", 0.0, 100.0, "pack internal resistance")
+    battery_soc_initial: float = _p("battery", "1", 0.0, 1.0, "state of charge at the start of a run")
     air_density_kg_m3: float = _p("aero", "kg/m^3", 0.0, 5.0, "air density")
     drag_area_frd_m2: tuple[float, float, float] = _p(
         "aero", "m^2", 0.0, 1e3, "drag coefficient x area per body axis", (3,)
@@ -89,6 +97,10 @@ class Airframe:
         for name in _SWITCHES:
             if getattr(self, name) not in (0, 1):
                 raise AirframeError(f"{name}: a model switch must be 0 (off) or 1 (on), got {getattr(self, name)!r}")
+        if np.any(np.diff(np.asarray(self.battery_cell_ocv_V)) < 0):
+            raise AirframeError("battery_cell_ocv_V: the open-circuit voltage must not fall as the charge rises")
+        if self.battery_cells_series != int(self.battery_cells_series):
+            raise AirframeError(f"battery_cells_series: must be an integer, got {self.battery_cells_series!r}")
         z = self.gear_points_m[:, 2]
         if np.any(z <= 0.0) or np.ptp(z) > 1e-9:
             raise AirframeError(
@@ -150,6 +162,15 @@ class Airframe:
     def torque_cap_input_rad_s2(self) -> float:
         """Largest propeller acceleration input any motor can give (torque cap / I_p), rad/s^2."""
         return self.torque_cap_ratio * self.hover_input_rad_s2
+
+    @functools.cached_property
+    def battery_capacity_Ah(self) -> float:
+        """Pack charge from full to empty, Ah: the energy divided by the mean open-circuit pack voltage over
+        the state of charge (trapezoid rule on the 11-point curve), so that discharging it at open-circuit
+        voltage delivers exactly ``battery_energy_Wh``."""
+        ocv = np.asarray(self.battery_cell_ocv_V, dtype=float)
+        mean_cell = float(np.sum(ocv[1:] + ocv[:-1]) / (2.0 * (ocv.size - 1)))
+        return self.battery_energy_Wh / (self.battery_cells_series * mean_cell)
 
     def replace(self, **changes: Any) -> Airframe:
         """A validated copy with some fields changed (for perturbed plants and studies)."""

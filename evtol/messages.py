@@ -55,6 +55,8 @@ from evtol.frames import (  # noqa: F401  (re-exported: the state layouts)
 N_ROTORS: Final = 6
 STEP_US: Final = 1000
 STEP_S: Final = STEP_US * 1e-6
+#: Steps between two ESC supply reports (``EscElectricalReport``; the DBC's 100 ms EscElectrical cycle).
+ELECTRICAL_EVERY: Final = 100
 
 assert N_INPUTS == N_ROTORS
 
@@ -104,6 +106,22 @@ class EscTelemetry:
     rotor_speed_rad_s: np.ndarray
     power_W: np.ndarray
     flags: np.ndarray
+
+
+@dataclass(frozen=True)
+class EscElectricalReport:
+    """What the six ESCs report of their supply (every 100 steps, motor-bus frames ``EscElectrical``).
+
+    step            the step counter k of the report
+    voltage_V       (6,) bus (pack terminal) voltage each ESC measures, V
+    current_A       (6,) current each ESC draws from the bus, A
+    temperature_C   (6,) motor temperature, degC
+    """
+
+    step: int
+    voltage_V: np.ndarray
+    current_A: np.ndarray
+    temperature_C: np.ndarray
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ from autopilot.core import FlightCore, StatusSource
 from evtol.airframe import Airframe
 from evtol.frames import X_ROTOR
 from evtol.lpv import LPVFamily
-from evtol.messages import HEALTHY, STEP_S, EscTelemetry, FailureStatus
+from evtol.messages import ELECTRICAL_EVERY, HEALTHY, N_ROTORS, STEP_S, EscTelemetry, FailureStatus
 from sitl.metrics import RunResult, metrics  # noqa: F401  (re-exported)
 from sitl.plant_core import LpvPlant, NonlinearPlant, PlantConfig
 from sitl.scenario import Scenario
@@ -133,6 +133,8 @@ def run_closed_loop(
     P = np.empty((K + 1, 6))
     RHO = np.empty(K + 1)
     REF = np.empty((K + 1, 4))
+    PEL = np.empty(K + 1)
+    soc_start = pl.battery.soc
     solve_s = []
     step_s = np.empty(K + 1)
     ph = plant_airframe.hover_power_W
@@ -147,8 +149,9 @@ def run_closed_loop(
         X[k] = x  # the true state is recorded; the flight core gets the rotor speeds as the ESCs report them
         esc = pl.telemetry()
         x[X_ROTOR] = esc.rotor_speed_rad_s  # (the same values without noise)
+        electrical = pl.electrical() if k % ELECTRICAL_EVERY == 0 else None  # the ESCs' 10 Hz supply report
         t0 = perf()
-        out = step(k * dt, x, esc)
+        out = step(k * dt, x, esc, electrical)
         t1 = perf()
         step_s[k] = t1 - t0
         statuses.append(out.status)
@@ -169,9 +172,11 @@ def run_closed_loop(
             n_apply, u_max_true, u_applied = pl.applied()  # at the step's start: the true u_max then
             UMT[k] = u_max_true
             P[k] = 100.0 * Ip * u_applied * n_apply / ph
+            PEL[k] = pl.electrical_power_W
         else:
             UMT[k] = pl.input_limit()
             P[k] = P[k - 1] if k > 0 else 100.0
+            PEL[k] = PEL[k - 1] if k > 0 else 0.0
     wall = perf() - wall0
     c = core.counters
     return RunResult(
@@ -193,4 +198,8 @@ def run_closed_loop(
         qp_failures=c.qp_failures,
         fallback_steps=c.fallback_steps,
         statuses=tuple(statuses),
+        electrical_power_W=PEL,
+        battery={"energy_Wh": pl.battery.energy_Wh, "soc_start": soc_start, "soc_end": pl.battery.soc,
+                 "energy_used_Wh": pl.battery.energy_used_Wh,
+                 "hover_power_W": N_ROTORS * plant_airframe.hover_power_W / plant_airframe.motor_efficiency},
     )

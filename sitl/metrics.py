@@ -47,6 +47,9 @@ class RunResult:
     qp_failures: int
     fallback_steps: int
     statuses: tuple = ()  # FailureStatus per step (harness runs)
+    #: Electrical power the battery delivered over each step, W (K,), and the pack at the start and the end.
+    electrical_power_W: np.ndarray | None = None
+    battery: dict | None = None  # {"energy_Wh", "soc_start", "soc_end", "energy_used_Wh", "hover_power_W"}
 
 
 def _settle_time(t: np.ndarray, x: np.ndarray) -> float:
@@ -57,6 +60,43 @@ def _settle_time(t: np.ndarray, x: np.ndarray) -> float:
         return math.inf
     bad = np.flatnonzero(~ok)
     return 0.0 if bad.size == 0 else float(t[bad[-1] + 1])
+
+
+#: The window at the end of a run over which the hover power "after the failure" is averaged, s.
+ENERGY_AFTER_WINDOW_S = 2.0
+
+
+HOVERING_MIN_FRACTION = 0.5  # end power below half the healthy hover power: not hovering (landed)
+
+
+def energy_metrics(r: RunResult) -> dict | None:
+    """Energy and hover endurance of a run (docs/results.md): the pack's energy used; the electrical hover
+    power before the failure (the healthy trim: six rotors at hover power / motor efficiency) and after it
+    (the mean over the run's last ``ENERGY_AFTER_WINDOW_S``); the hover endurance each leaves (energy left /
+    power, to an empty pack, no reserve), and the endurance the failure cost (what a healthy hover would have
+    left at the end of the run minus what is left). A run that ends below ``HOVERING_MIN_FRACTION`` of the
+    hover power (landed) has None for the after-figures."""
+    if r.electrical_power_W is None or r.battery is None:
+        return None
+    p = np.asarray(r.electrical_power_W, dtype=float)
+    b = r.battery
+    k = max(1, int(round(ENERGY_AFTER_WINDOW_S / r.dt_s)))
+    before = float(b["hover_power_W"])
+    after = float(np.mean(p[-k:]))
+    left0 = b["soc_start"] * b["energy_Wh"]
+    left1 = b["soc_end"] * b["energy_Wh"]
+    t_run = float(r.t_s[-1])
+    # Not hovering at the end (landed, disarmed): no hover power, so no endurance to compare (None, not inf).
+    hovering = before > 0 and after > HOVERING_MIN_FRACTION * before
+    end0 = 60.0 * left0 / before if before > 0 else None  # min
+    end1 = 60.0 * left1 / after if hovering else None
+    lost = end0 - t_run / 60.0 - end1 if (end0 is not None and end1 is not None) else None
+    return {"energy_used_Wh": float(b["energy_used_Wh"]), "battery_energy_Wh": float(b["energy_Wh"]),
+            "soc_start": float(b["soc_start"]), "soc_end": float(b["soc_end"]),
+            "hover_power_before_kW": before / 1e3, "hover_power_after_kW": after / 1e3,
+            "hover_power_increase_pct": 100.0 * (after / before - 1.0) if hovering else None,
+            "endurance_before_min": end0, "endurance_after_min": end1,
+            "endurance_lost_min": lost}
 
 
 def metrics(r: RunResult) -> dict:
@@ -107,4 +147,5 @@ def metrics(r: RunResult) -> dict:
             "count": int(r.solve_s.size),
         },
         "final_rotor_speeds_rad_s": x[-1, X_ROTOR].tolist(),
+        "energy": energy_metrics(r),
     }

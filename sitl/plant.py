@@ -39,8 +39,8 @@ from pathlib import Path
 import numpy as np
 
 from evtol.airframe import AirframeError, load_airframe
-from evtol.cli import CliError, Parser, add_busy_poll_option, run_cli
-from evtol.messages import N_ROTORS, STEP_S, STEP_US
+from evtol.cli import CliError, Parser, add_busy_poll_option, fraction, run_cli
+from evtol.messages import ELECTRICAL_EVERY, N_ROTORS, STEP_S, STEP_US
 from evtol.wire import hil
 from evtol.wire.busy_poll import PLANT_DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
 from evtol.wire.busy_poll import BusyPoll
@@ -52,8 +52,6 @@ from sitl.esc import FailureError, MotorFailure
 from sitl.plant_core import NonlinearPlant, PlantConfig
 from sitl.scenario import ScenarioError, load_scenario
 
-ELECTRICAL_EVERY = 100
-BUS_VOLTAGE_V = 800.0
 HEARTBEAT_EVERY = 1000
 RESEND_AFTER_S = 0.5
 
@@ -112,7 +110,8 @@ class PlantProcess:
         self.link: hil.MavStream | None = None
         self._u_last = np.full(6, self.af.hover_input_rad_s2)
         self._pending: dict[int, dict[int, float]] = {}
-        self._rec: dict[str, list] = {"t_s": [], "x": [], "u": [], "u_max": [], "power_pct": []}
+        self._rec: dict[str, list] = {"t_s": [], "x": [], "u": [], "u_max": [], "power_pct": [], "elec_W": []}
+        self._soc_start = plant.battery.soc
         self._ph = self.af.hover_power_W
         self._hil_sensor_every = 0  # HIL_SENSOR every this many steps (0: not requested)
 
@@ -238,11 +237,11 @@ class PlantProcess:
         frames = [enc(EscStatus(i, n_i, p_i, f_i, k)) for i, n_i, p_i, f_i in
                   zip(range(1, N_ROTORS + 1), telem.rotor_speed_rad_s.tolist(), power, telem.flags.tolist(),
                       strict=True)]
-        if k % ELECTRICAL_EVERY == 0:
-            for i in range(N_ROTORS):
-                p_w = power[i]
-                frames.append(enc(EscElectrical(
-                    i + 1, BUS_VOLTAGE_V, p_w / BUS_VOLTAGE_V, 25.0 + 15.0 * max(p_w, 0.0) / self._ph, k)))
+        if k % ELECTRICAL_EVERY == 0:  # the pack's terminal voltage and each ESC's current (sitl.battery)
+            el = pl.electrical()
+            for i, (v, a, c) in enumerate(zip(el.voltage_V.tolist(), el.current_A.tolist(), el.temperature_C.tolist(),
+                                              strict=True), 1):
+                frames.append(enc(EscElectrical(i, v, a, c, k)))
         # ESC statuses first, HIL last: the autopilot waits on its HIL socket, so it wakes once per step
         # with the whole step already in (see autopilot.app.Autopilot._wait).
         self.bus.send_batch(frames)
@@ -311,6 +310,7 @@ class PlantProcess:
         r["u"].append(u.copy())
         r["u_max"].append(u_max)
         r["power_pct"].append(100.0 * self.af.rotor_spin_kg_m2 * u_applied * n / self._ph)
+        r["elec_W"].append(self.plant.electrical_power_W)
 
     # ---- runs -----------------------------------------------------------------------------------
     def run(self) -> int:
@@ -400,6 +400,10 @@ class PlantProcess:
             t_s=np.asarray(r["t_s"]), x=np.asarray(r["x"]), u=np.asarray(r["u"]), u_max_true=np.asarray(r["u_max"]),
             u_max_ctrl=np.asarray(r["u_max"]), power_pct=np.asarray(r["power_pct"]), rho=np.full(K, np.nan),
             ref=nan, solve_s=np.array([]), step_s=np.array([]), wall_s=0.0, qp_failures=-1, fallback_steps=-1,
+            electrical_power_W=np.asarray(r["elec_W"]),
+            battery={"energy_Wh": self.plant.battery.energy_Wh, "soc_start": self._soc_start,
+                     "soc_end": self.plant.battery.soc, "energy_used_Wh": self.plant.battery.energy_used_Wh,
+                     "hover_power_W": N_ROTORS * self.af.hover_power_W / self.af.motor_efficiency},
         )
         m = metrics(res)
         for k in ("qp_failures", "fallback_steps", "solve_ms"):
@@ -454,6 +458,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--esc-speed-noise", type=float, default=0.0, help="ESC speed noise 1-sigma, rad/s")
     ap.add_argument("--esc-power-noise", type=float, default=0.0, help="ESC power noise 1-sigma, W")
     ap.add_argument("--airframe", default=None, help="plant airframe TOML (default: the paper's aircraft)")
+    ap.add_argument("--battery-soc", type=fraction, default=None,
+                    help="battery state of charge at the start, 0..1 (default: the airframe's, full)")
     ap.add_argument("--metrics-json", type=Path, default=None, help="write the run's metrics here at the end")
     ap.add_argument("--record", type=Path, default=None, help="write the state/command series (.npz) at the end")
     ap.add_argument("--connect-timeout", type=float, default=math.inf,
@@ -490,6 +496,7 @@ def main(argv: list[str] | None = None) -> int:
             airframe=af, failures=tuple(failures), pitch_rate_rad_s=math.radians(pitch or 0.0),
             roll_rate_rad_s=math.radians(roll or 0.0), altitude_m=altitude, on_ground=on_ground, ground=ground,
             esc_speed_noise_rad_s=args.esc_speed_noise, esc_power_noise_W=args.esc_power_noise, seed=args.seed,
+            battery_soc=args.battery_soc,
         )
     except (AirframeError, ScenarioError, ValueError, OSError) as exc:
         raise CliError(str(exc)) from None

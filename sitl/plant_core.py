@@ -33,7 +33,8 @@ from evtol.dynamics import (
 )
 from evtol.frames import ROTOR_SPEED, S_N1, X_ROTOR, all_finite, design_to_plant, plant_to_design
 from evtol.lpv import LPVFamily, build_family, rho_from_speed
-from evtol.messages import N_ROTORS, STEP_S, EscTelemetry
+from evtol.messages import N_ROTORS, STEP_S, EscElectricalReport, EscTelemetry
+from sitl.battery import BatteryPack
 from sitl.esc import MotorFailure, available_power_W
 
 # The compiled step, each kernel beside its numpy reference: sitl/plant_kernel.py (re-exported names).
@@ -66,8 +67,12 @@ class PlantConfig:
     seed: int = 0
     on_ground: bool = False
     ground: bool | None = None
+    #: Battery state of charge at the start, [0, 1]; None: the airframe's ``battery_soc_initial``.
+    battery_soc: float | None = None
 
     def __post_init__(self) -> None:
+        if self.battery_soc is not None and not (math.isfinite(self.battery_soc) and 0.0 <= self.battery_soc <= 1.0):
+            raise ValueError(f"PlantConfig.battery_soc must be in [0, 1], got {self.battery_soc!r}")
         if self.esc_speed_noise_rad_s < 0 or self.esc_power_noise_W < 0:
             raise ValueError("PlantConfig noise levels must be >= 0")
         for name in ("dt_s", "pitch_rate_rad_s", "roll_rate_rad_s", "altitude_m", "esc_speed_noise_rad_s",
@@ -155,6 +160,10 @@ class NonlinearPlant:
         self._u_max_at_apply = self.input_limit()
         self._sf_for: tuple[np.ndarray, np.ndarray] | None = None  # (state, specific force) of the last step
         self._report: EscTelemetry | None = None  # the ESC report of the current step, once made
+        #: The battery pack (sitl.battery), stepped with the motors' electrical power every step.
+        self.battery = BatteryPack(self.af, config.battery_soc)
+        self._eta = float(self.af.motor_efficiency)
+        self._motor_power_W = np.zeros(N_ROTORS)  # electrical power per motor over the last step, W
 
     # ---- interface shared with LpvPlant ------------------------------------------------------
     @property
@@ -260,8 +269,32 @@ class NonlinearPlant:
         )
         self.s = s_new
         self._sf_for = (s_new, sf_B)
+        self._draw_battery()
         self._c.k += 1
         self._c.counters.steps += 1
+
+    def _draw_battery(self) -> None:
+        """The battery delivers the six motors' electrical power over the step: shaft power I_p u n (u the
+        applied input, n the speed at the step's start) divided by the motor efficiency."""
+        m = self._motor_power_W
+        np.multiply(self._c.u_applied, self._n_at_apply, out=m)
+        m *= self.af.rotor_spin_kg_m2 / self._eta
+        self.battery.step(float(m.sum()), self.config.dt_s)
+
+    @property
+    def electrical_power_W(self) -> float:
+        """The six motors' electrical power over the last step, W (what the battery delivered)."""
+        return float(self._motor_power_W.sum())
+
+    def electrical(self) -> EscElectricalReport:
+        """What the six ESCs report of their supply now: the pack's terminal voltage (one bus), each ESC's
+        current (its electrical power over the last step / the voltage), a winding temperature that follows
+        the load (25 degC + 15 degC at hover power). Shapes (6,)."""
+        b = self.battery
+        v = b.state().voltage_V
+        cur = self._motor_power_W / v if v > 0 else np.zeros(N_ROTORS)
+        temp = 25.0 + 15.0 * np.maximum(self._motor_power_W * self._eta, 0.0) / self.af.hover_power_W
+        return EscElectricalReport(self._c.k, np.full(N_ROTORS, v), cur, temp)
 
     def _accept(self, u_cmd: np.ndarray) -> np.ndarray:
         u = np.asarray(u_cmd, dtype=float)
@@ -316,5 +349,6 @@ class LpvPlant(NonlinearPlant):
         self.x = m.x0 + m.A @ (self.x - m.x0) + m.B @ (u - m.u0)
         self.x[X_ROTOR] = np.maximum(self.x[X_ROTOR], 0.0)
         self.s = design_to_plant(self.x)
+        self._draw_battery()
         self._c.k += 1
         self._c.counters.steps += 1

@@ -43,6 +43,7 @@ ENDPOINT_PARAMS: tuple[ParamDef, ...] = (
     _f("GCS_RATE_ESC", 50.0, 0.0, _RATE_MAX_HZ, "Hz",
        "Per-motor telemetry rate: ESC_TELEMETRY_1_TO_4/5_TO_8 and NAMED_VALUE_FLOAT/INT motor values", "GCS"),
     _f("GCS_RATE_HOME", 0.5, 0.0, _RATE_MAX_HZ, "Hz", "HOME_POSITION rate", "GCS"),
+    _f("GCS_RATE_BAT", 1.0, 0.0, _RATE_MAX_HZ, "Hz", "BATTERY_STATUS rate (once the first supply report is in)", "GCS"),
 )
 
 

@@ -32,6 +32,7 @@ STREAM_RATE_PARAMS = (
     "GCS_RATE_HUD",
     "GCS_RATE_ESC",
     "GCS_RATE_HOME",
+    "GCS_RATE_BAT",
 )
 
 _I32 = (-(2**31), 2**31 - 1)
@@ -145,9 +146,54 @@ def sys_status(tel: VehicleTelemetry, now_us: int, inputs: StreamInputs) -> list
     received = inputs.rx_messages
     lost = inputs.rx_lost
     drop = clamp_int(10000.0 * lost / (received + lost), 0, 10000) if received + lost else 0
+    if tel.battery_remaining == tel.battery_remaining:  # known: the battery sensor is present and enabled
+        present |= s.MAV_SYS_STATUS_SENSOR_BATTERY
+        enabled |= s.MAV_SYS_STATUS_SENSOR_BATTERY
+        if tel.battery_charge_state < mavlink.MAV_BATTERY_CHARGE_STATE_CRITICAL:
+            health |= s.MAV_SYS_STATUS_SENSOR_BATTERY
+    volt_mV, curr_cA, remaining = _battery_units(tel)
     return [mavlink.MAVLink_sys_status_message(
         present, enabled, health, clamp_int(1000.0 * tel.load_fraction, 0, 1000),
-        65535, -1, -1, drop, clamp_int(inputs.rx_bad_data, 0, 65535), 0, 0, 0, 0)]
+        volt_mV, curr_cA, remaining, drop, clamp_int(inputs.rx_bad_data, 0, 65535), 0, 0, 0, 0)]
+
+
+def _battery_units(tel: VehicleTelemetry) -> tuple[int, int, int]:
+    """SYS_STATUS's battery fields: voltage mV (uint16: UINT16_MAX when unknown or above 65.534 V, as an
+    800 V pack is), current cA (int16: -1 when unknown or above 327.67 A), remaining % (-1 unknown)."""
+    v, a, r = tel.battery_voltage_V, tel.battery_current_A, tel.battery_remaining
+    volt = clamp_int(1000.0 * v, 0, 65534) if (v == v and 1000.0 * v <= 65534) else 65535
+    curr = clamp_int(100.0 * a, 0, 32767) if (a == a and 100.0 * a <= 32767) else -1
+    rem = clamp_int(100.0 * r, 0, 100) if r == r else -1
+    return volt, curr, rem
+
+
+def battery_status(tel: VehicleTelemetry, now_us: int, inputs: StreamInputs) -> list:
+    """BATTERY_STATUS of the pack (id 0). The pack voltage is split over the cell slots as the message
+    says for a battery above 65.534 V (slot i: 65534 mV until the rest is below it; cells 11-14 in
+    voltages_ext; unused slots UINT16_MAX in voltages, 0 in voltages_ext);
+    current_battery is -1 above 327.67 A (the field's range: the pack current is in NAMED_VALUE_FLOAT BAT_A
+    and in ESC_TELEMETRY per motor); consumed charge mAh, energy hJ, remaining %, time remaining s."""
+    if tel.battery_remaining != tel.battery_remaining:
+        return []
+    v_mV = max(0, int(round(1000.0 * tel.battery_voltage_V))) if tel.battery_voltage_V == tel.battery_voltage_V else 0
+    slots = []
+    for _ in range(14):  # cells 1-10 (voltages), 11-14 (voltages_ext): 14 x 65.534 V carries up to 917 V
+        if v_mV > 65534:
+            slots.append(65534)
+            v_mV -= 65534
+        else:
+            slots.append(v_mV)
+            v_mV = 0
+    cells = [v if v > 0 else 65535 for v in slots[:10]]  # unused: UINT16_MAX in voltages, 0 in voltages_ext
+    ext = slots[10:]
+    _, curr_cA, remaining = _battery_units(tel)
+    temp = clamp_int(100.0 * tel.battery_temperature_degC, -32767, 32767, 32767)
+    t_left = tel.battery_time_remaining_s
+    t_left = clamp_int(t_left, 1, 2**31 - 1) if math.isfinite(t_left) else 0  # 0: not provided (not drawing)
+    return [mavlink.MAVLink_battery_status_message(
+        0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LION, temp, cells, curr_cA,
+        clamp_int(tel.battery_consumed_mAh, 0, 2**31 - 1), clamp_int(tel.battery_energy_J / 100.0, 0, 2**31 - 1),
+        remaining, t_left, tel.battery_charge_state or mavlink.MAV_BATTERY_CHARGE_STATE_UNDEFINED, ext)]
 
 
 def extended_sys_state(tel: VehicleTelemetry, now_us: int, inputs: StreamInputs) -> list:
@@ -203,7 +249,7 @@ def _esc_fields(tel: VehicleTelemetry, motors: range, count: int) -> list:
             if c != c and v == v and v > 0.0:
                 c = tel.motor_power_W[k] / v
             temp.append(clamp_int(tel.motor_temperature_degC[k], 0, 255))
-            volt.append(clamp_int(v * 100.0, 0, 65535))
+            volt.append(clamp_int(v * 100.0, 0, 65534))  # 65535 would read as unknown: an 800 V bus saturates
             curr.append(clamp_int(c * 100.0, 0, 65535))
             rpm.append(clamp_int(abs(tel.rotor_speed_rad_s[k]) * 60.0 / (2.0 * math.pi), 0, 65535))
         else:
@@ -233,6 +279,13 @@ def named_value_floats(tel: VehicleTelemetry, now_us: int, inputs: StreamInputs)
     if tel.mpc_references is not None:
         for name, v in zip((b"REF_VZ", b"REF_Q", b"REF_P", b"REF_R"), tel.mpc_references, strict=True):
             out.append(mavlink.MAVLink_named_value_float_message(t, name, float32_or_nan(v)))
+    if tel.battery_remaining == tel.battery_remaining:  # the pack, in units MAVLink's battery fields cannot carry
+        out.append(mavlink.MAVLink_named_value_float_message(t, b"BAT_V", float32_or_nan(tel.battery_voltage_V)))
+        out.append(mavlink.MAVLink_named_value_float_message(t, b"BAT_A", float32_or_nan(tel.battery_current_A)))
+        out.append(mavlink.MAVLink_named_value_float_message(t, b"BAT_WH",
+                                                             float32_or_nan(tel.battery_energy_J / 3600.0)))
+        out.append(mavlink.MAVLink_named_value_float_message(t, b"BAT_MIN", float32_or_nan(
+            tel.battery_time_remaining_s / 60.0)))
     return out
 
 
@@ -280,5 +333,6 @@ STREAMS: tuple[StreamDef, ...] = (
     StreamDef(mavlink.MAVLINK_MSG_ID_NAMED_VALUE_INT, "GCS_RATE_ESC", 0.0, named_value_ints),
     StreamDef(mavlink.MAVLINK_MSG_ID_HOME_POSITION, "GCS_RATE_HOME", 0.0, home_position),
     StreamDef(mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, None, 1.0, system_time),
+    StreamDef(mavlink.MAVLINK_MSG_ID_BATTERY_STATUS, "GCS_RATE_BAT", 0.0, battery_status),
 )
 """Every stream, in the order the messages of one poll are sent."""
