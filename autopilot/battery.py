@@ -10,8 +10,10 @@ State: the remaining fraction, the charge and energy counted, the time of the la
 Estimate: at the first report the state of charge is read off the open-circuit curve of the autopilot's
 own airframe copy (``battery_cell_ocv_V``), with the voltage under load corrected by the pack resistance
 (OCV = V + R I); from then on the charge is counted (coulomb counting, I dt) against
-``Airframe.battery_capacity_Ah``. Energy used is counted as V I dt. The endurance is the energy left over
-the present electrical power (to an empty pack, no reserve). The level only rises (NONE -> LOW -> CRITICAL)
+``Airframe.battery_capacity_Ah``. Energy used is counted as V I dt (at the terminals, as BATTERY_STATUS
+says). The energy left is the open-circuit voltage integrated over the charge left
+(``Airframe.battery_energy_below_Wh``); the endurance is that over the power the cells give now,
+(V + R I) I (to an empty pack, no reserve). The level only rises (NONE -> LOW -> CRITICAL)
 until ``reset`` (a new simulation).
 """
 
@@ -141,9 +143,9 @@ class BatteryMonitor:
             self._energy_Wh_used += v * i * dt / 3600.0
         self._last_t = t_s
         remaining = max(0.0, self._soc - self._charge_Ah / self._capacity_Ah)
-        left = remaining * self._energy_Wh
-        power = v * i
-        endurance = 3600.0 * left / power if power > 0 else math.inf
+        left = self.airframe.battery_energy_below_Wh(remaining)
+        cells_W = (v + self._R * i) * i  # what the cells give: the terminal power plus the R I^2 lost inside
+        endurance = 3600.0 * left / cells_W if cells_W > 0 else math.inf
         level = self._level
         c = self.config
         if remaining <= c.critical_threshold:

@@ -172,6 +172,21 @@ class Airframe:
         mean_cell = float(np.sum(ocv[1:] + ocv[:-1]) / (2.0 * (ocv.size - 1)))
         return self.battery_energy_Wh / (self.battery_cells_series * mean_cell)
 
+    def battery_energy_below_Wh(self, soc: float) -> float:
+        """Energy the cells hold at state of charge ``soc`` (clamped to [0, 1]) down to empty, Wh: the capacity
+        times the pack's open-circuit voltage integrated over the charge (exact on the piecewise-linear curve;
+        ``battery_energy_Wh`` at soc 1)."""
+        s = min(max(float(soc), 0.0), 1.0)
+        ocv = [float(v) for v in self.battery_cell_ocv_V]
+        n = len(ocv) - 1
+        h = 1.0 / n
+        k = min(int(s / h), n - 1)
+        whole = sum(0.5 * (ocv[i] + ocv[i + 1]) * h for i in range(k))
+        w = (s - k * h) / h
+        v_s = (1.0 - w) * ocv[k] + w * ocv[k + 1]
+        part = 0.5 * (ocv[k] + v_s) * (s - k * h)
+        return self.battery_capacity_Ah * self.battery_cells_series * (whole + part)
+
     def replace(self, **changes: Any) -> Airframe:
         """A validated copy with some fields changed (for perturbed plants and studies)."""
         return dataclasses.replace(self, **changes)

@@ -221,6 +221,20 @@ def _flight_report(args: argparse.Namespace) -> int:
     if m["detected_at_s"] is not None:
         lines.append(f"failure detected   at {m['detected_at_s']:.3f} s" +
                      (f" ({m['failure_texts'][0]})" if m["failure_texts"] else ""))
+    e = m["energy"]
+    if e is not None:
+        def _n(x, fmt):
+            return "-" if x is None else format(x, fmt)
+        lines += [
+            f"energy used        {e['energy_used_Wh']:.1f} Wh",
+            f"electrical power   {_n(e['power_before_kW'], '.1f')} kW before the failure, "
+            f"{_n(e['power_after_kW'], '.1f')} kW at the end ({_n(e['power_increase_pct'], '+.1f')} %)",
+            f"hover endurance    {_n(e['endurance_before_min'], '.2f')} min at the failure, "
+            f"{_n(e['endurance_after_min'], '.2f')} min at the end; lost to the failure "
+            f"{_n(e['endurance_lost_min'], '.2f')} min",
+        ]
+    else:
+        lines.append("energy             - (no battery telemetry in the log)")
     gaps = m["tlog"].get("sequence_gaps", 0)
     lines.append(f"log: {m['tlog'].get('records', 0)} records, {gaps} sequence gaps, "
                  f"{m['tlog'].get('truncated_bytes', 0)} truncated bytes")

@@ -54,7 +54,8 @@ from gcs_tools.link import StatusTextAssembler, mavlink
 from gcs_tools.telemetry import N_MOTORS, RPM_TO_RAD_S, quat_to_dcm
 from gcs_tools.tlog import TlogRecord, TlogStats, read_tlog
 
-__all__ = ["FlightLog", "FlightEvent", "load_flight", "build_flight", "flight_metrics", "FlightLogError"]
+__all__ = ["FlightLog", "FlightEvent", "load_flight", "build_flight", "flight_metrics", "flight_energy",
+           "FlightLogError"]
 
 _SESSION_RESET_S = 1.0
 _TEXT_MARGIN_S = 0.05
@@ -93,6 +94,10 @@ class FlightLog:
     #: The MPC's references (NAMED_VALUE_FLOAT REF_*): times (R,) and (R, 4) = vz m/s, q, p, r rad/s.
     ref_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     refs: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    #: The pack (NAMED_VALUE_FLOAT BAT_V, BAT_A, BAT_WH, BAT_MIN): times (B,) and (B, 4) = voltage V,
+    #: current A, energy used Wh, hover endurance left min (inf when not drawing power).
+    bat_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    battery: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
 
     @property
     def duration_s(self) -> float:
@@ -103,6 +108,7 @@ class FlightLog:
 
 
 _REF_NAMES = ("REF_VZ", "REF_Q", "REF_P", "REF_R")
+_BAT_NAMES = ("BAT_V", "BAT_A", "BAT_WH", "BAT_MIN")
 
 
 class _Builder:
@@ -120,6 +126,8 @@ class _Builder:
         self.pwr: list[tuple] = []  # (t, p1..p6)
         self.refs: list[tuple] = []  # (t, vz_ref, q_ref, p_ref, r_ref): the MPC's eq. (15) references
         self.ref_now: dict[str, float] = {}
+        self.bat: list[tuple] = []  # (t, V, A, Wh used, endurance min)
+        self.bat_now: dict[str, float] = {}
         self.n_now = [math.nan] * N_MOTORS
         self.p_now: dict[int, float] = {}
         self.p_time = math.nan
@@ -180,6 +188,12 @@ class _Builder:
             if len(self.ref_now) == len(_REF_NAMES) and not math.isnan(self.t):
                 self.refs.append((self.t, *(self.ref_now[n] for n in _REF_NAMES)))
                 self.ref_now = {}
+            return
+        if name in _BAT_NAMES:
+            self.bat_now[name] = float(m.value)
+            if len(self.bat_now) == len(_BAT_NAMES) and not math.isnan(self.t):
+                self.bat.append((self.t, *(self.bat_now[n] for n in _BAT_NAMES)))
+                self.bat_now = {}
             return
         if not (name.startswith("MOT") and name.endswith("_PWR") and name[3:-4].isdigit()):
             return
@@ -243,9 +257,11 @@ def build_flight(records: list[TlogRecord], stats: TlogStats | None = None) -> F
     b._flush_power()
     pwr = np.array(b.pwr, float).reshape(-1, 1 + N_MOTORS)
     refs = np.array(b.refs, float).reshape(-1, 5)
+    bat = np.array(b.bat, float).reshape(-1, 5)
     return FlightLog(t_s=t, x=x, vel_ned_m_s=vel_ned, esc_t_s=esc[:, 0], rotor_speed_rad_s=esc[:, 1:],
                      power_t_s=pwr[:, 0], motor_power_W=pwr[:, 1:], events=b.events, stats=stats,
-                     sessions=b.sessions + 1, message_counts=dict(b.counts), ref_t_s=refs[:, 0], refs=refs[:, 1:])
+                     sessions=b.sessions + 1, message_counts=dict(b.counts), ref_t_s=refs[:, 0], refs=refs[:, 1:],
+                     bat_t_s=bat[:, 0], battery=bat[:, 1:])
 
 
 def _euler_q(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -322,4 +338,43 @@ def flight_metrics(log: FlightLog, hover_power_W: float, t_from: float | None = 
         # texts carry the last time seen before them: allow one telemetry period before the window
         "failure_texts": [e.text for e in log.events if e.kind == "text" and "lost power" in e.text
                           and t[0] - _TEXT_MARGIN_S <= e.t_s <= t[-1]],
+        "energy": flight_energy(log, float(t[0]), float(t[-1]), det[0].t_s if det else None),
     }
+
+
+#: Seconds of telemetry averaged for the power before the failure (just before it) and after it (the window's end).
+ENERGY_AVERAGE_S = 2.0
+
+
+def flight_energy(log: FlightLog, t0_s: float, t1_s: float, t_fail_s: float | None) -> dict | None:
+    """Energy and hover endurance over [t0_s, t1_s] from the pack's telemetry (BAT_*), like
+    ``sitl.metrics.energy_metrics``: energy used in the window (Wh); the electrical power (V I, kW) over the
+    ``ENERGY_AVERAGE_S`` before the failure ``t_fail_s`` (None: the window's first seconds) and over the window's
+    last ``ENERGY_AVERAGE_S``; the hover endurance the autopilot reported at the failure and at the window's end
+    (min); the endurance the failure cost = endurance at the failure - time since - endurance at the end.
+    None when the log has no battery telemetry in the window."""
+    sel = _window(log.bat_t_s, t0_s, t1_s)
+    if sel.sum() < 2:
+        return None
+    tb, b = log.bat_t_s[sel], log.battery[sel]
+    power_kW = b[:, 0] * b[:, 1] / 1000.0
+    t_before = t_fail_s if t_fail_s is not None else float(tb[0]) + ENERGY_AVERAGE_S
+    pre = (tb >= t_before - ENERGY_AVERAGE_S) & (tb < t_before)
+    post = tb > float(tb[-1]) - ENERGY_AVERAGE_S
+    i_fail = int(np.searchsorted(tb, t_before, side="left")) - 1 if t_fail_s is not None else 0
+    i_fail = max(i_fail, 0)
+
+    def finite(x: float) -> float | None:
+        return float(x) if math.isfinite(x) else None
+
+    end_before, end_after = finite(b[i_fail, 3]), finite(b[-1, 3])
+    lost = (end_before - (tb[-1] - tb[i_fail]) / 60.0 - end_after
+            if end_before is not None and end_after is not None else None)
+    p_before = float(np.mean(power_kW[pre])) if pre.any() else None
+    p_after = float(np.mean(power_kW[post]))
+    return {"energy_used_Wh": float(b[-1, 2] - b[0, 2]),
+            "power_before_kW": p_before, "power_after_kW": p_after,
+            "power_increase_pct": 100.0 * (p_after / p_before - 1.0) if p_before else None,
+            "endurance_before_min": end_before, "endurance_after_min": end_after,
+            "endurance_lost_min": float(lost) if lost is not None else None,
+            "at_failure_s": float(tb[i_fail]) if t_fail_s is not None else None}

@@ -151,6 +151,42 @@ def _claims(s: Suite) -> list[tuple[str, bool, str]]:
     return out
 
 
+def _trim_power_change_pct(case: str) -> float | None:
+    """The hover power change the failure's trim predicts (evtol.trim: sum of the six shaft powers), %."""
+    from evtol.airframe import load_airframe
+    from evtol.trim import trim
+    from sitl.scenario import load_scenario
+
+    sc = load_scenario(case)
+    if not sc.failures:
+        return None
+    f = sc.failures[0]
+    return float(np.sum(trim(load_airframe(), f.motor, f.power).motor_power_pct) / 6.0 - 100.0)
+
+
+def _energy(s: Suite) -> list[str]:
+    """Per case (AMPC): the electrical hover power before and after the failure, the energy used over the run
+    and the hover endurance the failure costs (sitl.metrics.energy_metrics; the pack of docs/model.md)."""
+    out = ["Not in the paper (it has no battery). The pack of docs/model.md (150 kWh, assumed), full at the start; "
+           "electrical power = shaft power / 0.92. Before: the healthy hover; after: the mean over the run's last "
+           "2 s; trim: the change the failure's hover trim predicts (sum of the six shaft powers, evtol.trim); "
+           "endurance: hover time to an empty pack at that power, no reserve; lost: what a healthy hover would "
+           "still have at the end of the run minus what is left. The adaptive MPC (`results.json` has every "
+           "run's `energy`).", "",
+           "| case | failed motor, power | hover power before kW | after kW | change % | trim % | energy used Wh | "
+           "endurance before min | after min | lost min |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for c in CASES:
+        e = s.metrics[(c, "ampc", "nonlinear")]["energy"]
+        p = PAPER_TABLE5[c]
+        fail = "none" if p["failed"] == "N/A" else f"{p['failed']}, {p['power']}"
+        tr = _trim_power_change_pct(c)
+        out.append(f"| {c} | {fail} | {e['hover_power_before_kW']:.1f} | {e['hover_power_after_kW']:.1f} | "
+                   f"{e['hover_power_increase_pct']:+.2f} | {'-' if tr is None else format(tr, '+.2f')} | "
+                   f"{e['energy_used_Wh']:.0f} | {e['endurance_before_min']:.2f} | "
+                   f"{e['endurance_after_min']:.2f} | {e['endurance_lost_min']:.2f} |")
+    return out
+
+
 def _figures(s: Suite, figdir: Path) -> list[Path]:
     r = s.results
     p = s.preset
@@ -271,6 +307,7 @@ def write_report(suites: list[Suite], docs: Path, command: str) -> Path:
                 lines.append(f"| {c} | {k.upper()} | {m['rmse']['sum']:.4f} | {m['peak_motor_power_pct']:.1f} "
                              f"({TAGS[m['peak_power_motor'] - 1]}) | {m['max_abs_vy_m_s']:.3f} | "
                              f"{m['altitude_loss_m']:.3f} | {st} | {m['recovered']} |")
+        lines += ["", "### Energy and hover endurance", ""] + _energy(s)
         lines += ["", "### The paper's claims", "", "| claim | holds | evidence |", "|---|---|---|"]
         for claim, ok, ev in _claims(s):
             lines.append(f"| {claim} | {'holds' if ok else '**does not hold**'} | {ev} |")

@@ -16,6 +16,10 @@ q_NB                   ATTITUDE_QUATERNION (w, x, y, z)            body FRD -> N
 rotor_speed_rad_s      ESC_TELEMETRY_1_TO_4 / 5_TO_8 rpm           rad/s (1 rpm resolution)
 motor_power_W          NAMED_VALUE_FLOAT MOT1_PWR .. MOT6_PWR      W (shaft power I_p u n)
 detected_*             NAMED_VALUE_INT FD_MOTOR, FLOAT FD_PWR      motor 1..6 (0 none), fraction
+battery_voltage_V ..   NAMED_VALUE_FLOAT BAT_V, BAT_A, BAT_WH,     V, A, Wh used, min of hover
+                       BAT_MIN
+battery_remaining_pct  BATTERY_STATUS battery_remaining, charge_state  %, MAV_BATTERY_CHARGE_STATE
+endurance_at_failure   BAT_MIN when FD_MOTOR turns 0 -> non-zero   min (hover endurance then)
 last_text              STATUSTEXT (reassembled by the link)        text
 =====================  ==========================================  ==========================
 
@@ -40,6 +44,10 @@ N_MOTORS = N_ROTORS  # the rotor count of evtol.messages
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
 _TIMED = ("ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "NAMED_VALUE_FLOAT",
           "NAMED_VALUE_INT")
+
+
+_BATTERY_NAMES = {"BAT_V": "battery_voltage_V", "BAT_A": "battery_current_A", "BAT_WH": "battery_energy_used_Wh",
+                  "BAT_MIN": "battery_endurance_min"}
 
 
 def quat_to_dcm(q: np.ndarray) -> np.ndarray:
@@ -81,6 +89,15 @@ class TelemetryState:
     detected_motor: int | None = None
     detected_power_fraction: float | None = None
     relative_alt_m: float | None = None
+    battery_voltage_V: float = math.nan
+    battery_current_A: float = math.nan
+    battery_energy_used_Wh: float = math.nan
+    battery_endurance_min: float = math.nan
+    battery_remaining_pct: int | None = None
+    battery_charge_state: int | None = None
+    #: Hover endurance (min) when the detector first named a motor, and the sim time then.
+    endurance_at_failure_min: float | None = None
+    failure_detected_at_s: float | None = None
     last_text: str = ""
     last_text_severity: int | None = None
     counts: dict[str, int] = field(default_factory=dict)
@@ -125,11 +142,21 @@ class TelemetryState:
                     self.motor_power_W[k - 1] = float(m.value)
             elif name == "FD_PWR":
                 self.detected_power_fraction = float(m.value)
+            elif name in _BATTERY_NAMES:
+                setattr(self, _BATTERY_NAMES[name], float(m.value))
         elif t == "NAMED_VALUE_INT":
             if m.name == "FD_MOTOR":
-                self.detected_motor = int(m.value)
+                seen_none, self.detected_motor = self.detected_motor == 0, int(m.value)
+                # Only a change seen from "none": connecting after the failure gives no endurance "at" it.
+                if self.detected_motor and seen_none and self.failure_detected_at_s is None:
+                    self.failure_detected_at_s = self.time_s
+                    e = self.battery_endurance_min
+                    self.endurance_at_failure_min = e if math.isfinite(e) else None
             elif m.name == "MOT_PLIM":
                 self.power_limited_mask = int(m.value)
+        elif t == "BATTERY_STATUS" and m.id == 0:
+            self.battery_remaining_pct = None if m.battery_remaining < 0 else int(m.battery_remaining)
+            self.battery_charge_state = int(m.charge_state)
 
     def note_text(self, severity: int, text: str) -> None:
         """Remember the last (reassembled) STATUSTEXT."""

@@ -18,7 +18,7 @@ from gcs_tools.flightlog import MOTOR_TAGS
 from gcs_tools.link import LinkStats, SequenceCounter, mavlink, severity_name
 from gcs_tools.telemetry import N_MOTORS, TelemetryState
 
-__all__ = ["render", "watch", "frame_ready"]
+__all__ = ["render", "watch", "frame_ready", "battery_line"]
 
 CLEAR = "\x1b[H\x1b[2J"
 _STATUS = {v: e.name.removeprefix("MAV_STATE_") for v, e in mavlink.enums["MAV_STATE"].items()}
@@ -31,9 +31,11 @@ def _f(x: float | None, fmt: str) -> str:
 
 
 def frame_ready(s: TelemetryState) -> bool:
-    """The frame has mode, landed state, position, attitude and all rotor speeds."""
+    """The frame has mode, landed state, position, attitude and all rotor speeds, and, once the vehicle has
+    shown it has a pack (BAT_V at the ESC rate), the pack's BATTERY_STATUS (1 Hz) too."""
+    battery_ok = s.battery_remaining_pct is not None or math.isnan(s.battery_voltage_V)
     return (s.heartbeats > 0 and s.landed_state is not None and s.position_ned_m is not None
-            and s.rates_rad_s is not None and not any(math.isnan(n) for n in s.rotor_speed_rad_s))
+            and s.rates_rad_s is not None and not any(math.isnan(n) for n in s.rotor_speed_rad_s) and battery_ok)
 
 
 def render(s: TelemetryState, hover_power_W: float | None = None, link: LinkStats | None = None,
@@ -74,6 +76,12 @@ def render(s: TelemetryState, hover_power_W: float | None = None, link: LinkStat
     else:
         lines.append(f"detected failure: motor {f[0]} ({MOTOR_TAGS[f[0] - 1] if 1 <= f[0] <= 6 else '?'}), "
                      f"{_f(100.0 * f[1], '.0f')}% power left")
+    lines.append(battery_line(s))
+    if s.endurance_at_failure_min is not None:
+        now = s.battery_endurance_min
+        since = s.time_s - s.failure_detected_at_s if s.failure_detected_at_s is not None else math.nan
+        lines.append(f"hover endurance at the failure {s.endurance_at_failure_min:.1f} min, now {_f(now, '.1f')} min "
+                     f"({_f(since, '.1f')} s later)")
     if s.last_text:
         sev = severity_name(s.last_text_severity) if s.last_text_severity is not None else ""
         lines.append(f"last message [{sev}]: {s.last_text}")
@@ -83,6 +91,22 @@ def render(s: TelemetryState, hover_power_W: float | None = None, link: LinkStat
         gaps = seq.total_gaps if seq is not None else 0
         lines.append(f"link: {link.messages} messages, {gaps} sequence gaps, {link.bad_data} bad")
     return lines
+
+
+_CHARGE = {v: e.name.removeprefix("MAV_BATTERY_CHARGE_STATE_") for v, e in
+           mavlink.enums["MAV_BATTERY_CHARGE_STATE"].items()}
+
+
+def battery_line(s: TelemetryState) -> str:
+    """The pack: remaining %, charge state, voltage, current, power, energy used, hover endurance left."""
+    if s.battery_remaining_pct is None and math.isnan(s.battery_voltage_V):
+        return "battery -"
+    state = _CHARGE.get(s.battery_charge_state, "?") if s.battery_charge_state is not None else "?"
+    v, a = s.battery_voltage_V, s.battery_current_A
+    kw = v * a / 1000.0 if v == v and a == a else None
+    return (f"battery {_f(s.battery_remaining_pct, 'd')}% {state}   {_f(v, '.1f')} V {_f(a, '.1f')} A "
+            f"{_f(kw, '.1f')} kW   used {_f(s.battery_energy_used_Wh / 1000.0, '.3f')} kWh   hover endurance "
+            f"{_f(s.battery_endurance_min, '.1f')} min")
 
 
 def watch(session: Session, *, rate_hz: float = 4.0, once: bool = False, timeout_s: float = 10.0,

@@ -98,9 +98,28 @@ class BatteryPack:
 
     @property
     def energy_left_Wh(self) -> float:
-        """Energy the cells still hold (to an empty pack, no reserve), Wh: soc x the pack energy."""
-        return self.soc * self.energy_Wh
+        """Energy the cells still hold (to an empty pack, no reserve), Wh: the open-circuit voltage integrated
+        over the charge left (``Airframe.battery_energy_below_Wh``)."""
+        return self.airframe.battery_energy_below_Wh(self.soc)
 
     def state(self) -> BatteryState:
         return BatteryState(self.soc, self.ocv_V(), self._voltage_V, self._current_A, self._power_W,
                             self.charge_used_Ah, self.energy_used_Wh, self.energy_left_Wh, self.overloads)
+
+
+def run_summary(pack: BatteryPack, soc_start: float) -> dict:
+    """The pack over a run, for ``sitl.metrics.energy_metrics`` (JSON-able): its energy, the state of charge at
+    the start and the end, the energy drawn from the cells, the healthy hover's electrical power at the
+    terminals (six rotors at hover power / motor efficiency) and what that hover draws from the cells at the
+    start's charge (P x OCV / V: the R I^2 the pack loses inside), and the cells-to-terminals power ratio
+    OCV / V of the run's last step."""
+    af = pack.airframe
+    hover_W = 6 * af.hover_power_W / af.motor_efficiency
+    start = BatteryPack(af, soc_start)
+    v0, _ = start.terminal(hover_W)
+    st = pack.state()
+    return {"energy_Wh": pack.energy_Wh, "soc_start": soc_start, "soc_end": pack.soc,
+            "energy_left_start_Wh": af.battery_energy_below_Wh(soc_start), "energy_left_end_Wh": pack.energy_left_Wh,
+            "energy_used_Wh": pack.energy_used_Wh, "hover_power_W": hover_W,
+            "hover_cell_power_W": hover_W * start.ocv_V() / v0 if v0 > 0 else math.inf,
+            "cell_to_terminal_end": st.ocv_V / st.voltage_V if st.voltage_V > 0 else math.inf}

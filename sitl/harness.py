@@ -19,7 +19,8 @@ from autopilot.core import FlightCore, StatusSource
 from evtol.airframe import Airframe
 from evtol.frames import X_ROTOR
 from evtol.lpv import LPVFamily
-from evtol.messages import ELECTRICAL_EVERY, HEALTHY, N_ROTORS, STEP_S, EscTelemetry, FailureStatus
+from evtol.messages import ELECTRICAL_EVERY, HEALTHY, STEP_S, EscTelemetry, FailureStatus
+from sitl.battery import run_summary
 from sitl.metrics import RunResult, metrics  # noqa: F401  (re-exported)
 from sitl.plant_core import LpvPlant, NonlinearPlant, PlantConfig
 from sitl.scenario import Scenario
@@ -199,7 +200,5 @@ def run_closed_loop(
         fallback_steps=c.fallback_steps,
         statuses=tuple(statuses),
         electrical_power_W=PEL,
-        battery={"energy_Wh": pl.battery.energy_Wh, "soc_start": soc_start, "soc_end": pl.battery.soc,
-                 "energy_used_Wh": pl.battery.energy_used_Wh,
-                 "hover_power_W": N_ROTORS * plant_airframe.hover_power_W / plant_airframe.motor_efficiency},
+        battery=run_summary(pl.battery, soc_start),
     )

@@ -49,7 +49,7 @@ class RunResult:
     statuses: tuple = ()  # FailureStatus per step (harness runs)
     #: Electrical power the battery delivered over each step, W (K,), and the pack at the start and the end.
     electrical_power_W: np.ndarray | None = None
-    battery: dict | None = None  # {"energy_Wh", "soc_start", "soc_end", "energy_used_Wh", "hover_power_W"}
+    battery: dict | None = None  # sitl.battery.run_summary
 
 
 def _settle_time(t: np.ndarray, x: np.ndarray) -> float:
@@ -73,9 +73,9 @@ def energy_metrics(r: RunResult) -> dict | None:
     """Energy and hover endurance of a run (docs/results.md): the pack's energy used; the electrical hover
     power before the failure (the healthy trim: six rotors at hover power / motor efficiency) and after it
     (the mean over the run's last ``ENERGY_AFTER_WINDOW_S``); the hover endurance each leaves (energy left /
-    power, to an empty pack, no reserve), and the endurance the failure cost (what a healthy hover would have
-    left at the end of the run minus what is left). A run that ends below ``HOVERING_MIN_FRACTION`` of the
-    hover power (landed) has None for the after-figures."""
+    power drawn from the cells, to an empty pack, no reserve), and the endurance the failure cost (what a
+    healthy hover would have left at the end of the run minus what is left). A run that ends below
+    ``HOVERING_MIN_FRACTION`` of the hover power (landed) has None for the after-figures."""
     if r.electrical_power_W is None or r.battery is None:
         return None
     p = np.asarray(r.electrical_power_W, dtype=float)
@@ -83,13 +83,16 @@ def energy_metrics(r: RunResult) -> dict | None:
     k = max(1, int(round(ENERGY_AFTER_WINDOW_S / r.dt_s)))
     before = float(b["hover_power_W"])
     after = float(np.mean(p[-k:]))
-    left0 = b["soc_start"] * b["energy_Wh"]
-    left1 = b["soc_end"] * b["energy_Wh"]
+    left0 = float(b["energy_left_start_Wh"])
+    left1 = float(b["energy_left_end_Wh"])
     t_run = float(r.t_s[-1])
     # Not hovering at the end (landed, disarmed): no hover power, so no endurance to compare (None, not inf).
     hovering = before > 0 and after > HOVERING_MIN_FRACTION * before
-    end0 = 60.0 * left0 / before if before > 0 else None  # min
-    end1 = 60.0 * left1 / after if hovering else None
+    # Endurance: the energy the cells hold over the power drawn from them (the terminal power x OCV / V).
+    cells0 = float(b["hover_cell_power_W"])
+    cells1 = after * float(b["cell_to_terminal_end"])
+    end0 = 60.0 * left0 / cells0 if before > 0 else None  # min
+    end1 = 60.0 * left1 / cells1 if hovering else None
     lost = end0 - t_run / 60.0 - end1 if (end0 is not None and end1 is not None) else None
     return {"energy_used_Wh": float(b["energy_used_Wh"]), "battery_energy_Wh": float(b["energy_Wh"]),
             "soc_start": float(b["soc_start"]), "soc_end": float(b["soc_end"]),

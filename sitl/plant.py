@@ -48,6 +48,7 @@ from evtol.wire.can_tcp import DEFAULT_PORT as CAN_PORT
 from evtol.wire.can_tcp import TcpCanHub
 from evtol.wire.hil import mavlink
 from evtol.wire.motor_bus import EscCommand, EscElectrical, EscStatus, MotorBusCodec, StepTracker
+from sitl.battery import run_summary
 from sitl.esc import FailureError, MotorFailure
 from sitl.plant_core import NonlinearPlant, PlantConfig
 from sitl.scenario import ScenarioError, load_scenario
@@ -401,9 +402,7 @@ class PlantProcess:
             u_max_ctrl=np.asarray(r["u_max"]), power_pct=np.asarray(r["power_pct"]), rho=np.full(K, np.nan),
             ref=nan, solve_s=np.array([]), step_s=np.array([]), wall_s=0.0, qp_failures=-1, fallback_steps=-1,
             electrical_power_W=np.asarray(r["elec_W"]),
-            battery={"energy_Wh": self.plant.battery.energy_Wh, "soc_start": self._soc_start,
-                     "soc_end": self.plant.battery.soc, "energy_used_Wh": self.plant.battery.energy_used_Wh,
-                     "hover_power_W": N_ROTORS * self.af.hover_power_W / self.af.motor_efficiency},
+            battery=run_summary(self.plant.battery, self._soc_start),
         )
         m = metrics(res)
         for k in ("qp_failures", "fallback_steps", "solve_ms"):

@@ -27,6 +27,10 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 
+def af_R(airframe) -> float:
+    return float(airframe.battery_resistance_ohm)
+
+
 def _small_pack_toml(energy_Wh: float) -> str:
     """The packaged airframe file with a smaller pack (the tests' airframe: levels reached in seconds)."""
     text = resources.files("evtol.data").joinpath("hexa_evtol.toml").read_text()
@@ -73,8 +77,10 @@ def test_the_monitor_reads_the_charge_off_the_voltage_then_counts_it(airframe):
     b = pl.battery.state()
     assert st.energy_used_Wh / pl.battery.energy_used_Wh == pytest.approx(b.voltage_V / b.ocv_V, rel=0.01)
     assert b.voltage_V / b.ocv_V < 0.97
-    assert st.endurance_s / 60.0 == pytest.approx(pl.battery.energy_left_Wh / (st.voltage_V * st.current_A) * 60.0,
-                                                  rel=0.01)
+    # Endurance: the energy the cells hold over what they give, the terminal power plus R I^2.
+    cells_W = (st.voltage_V + af_R(airframe) * st.current_A) * st.current_A
+    assert cells_W == pytest.approx(b.ocv_V * b.current_A, rel=1e-3)
+    assert st.endurance_s / 3600.0 == pytest.approx(pl.battery.energy_left_Wh / cells_W, rel=0.01)
     assert st.level is BatteryLevel.OK
     with pytest.raises(ValueError, match="BAT_CRIT_THR"):
         BatteryConfig(low_threshold=0.12, critical_threshold=0.2)

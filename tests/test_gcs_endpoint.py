@@ -759,9 +759,9 @@ def test_default_config_uses_px4_sitl_ports() -> None:
 
 def test_what_qgroundcontrol_asks_on_connecting_is_answered_without_text_to_the_pilot(rig: Rig) -> None:
     """QGroundControl's connect conversation, in its order: heartbeat as a GCS, PROTOCOL_VERSION (both
-    ways), AUTOPILOT_VERSION, COMPONENT_METADATA / COMPONENT_INFORMATION, HOME_POSITION, SYSTEM_TIME, the
-    three mission lists, the parameters. Each is answered as current PX4 answers it (UNSUPPORTED for what
-    this vehicle does not serve), and none puts a STATUSTEXT in front of the pilot."""
+    ways), AUTOPILOT_VERSION, COMPONENT_METADATA / COMPONENT_INFORMATION, HOME_POSITION, SYSTEM_TIME,
+    BATTERY_STATUS, the three mission lists, the parameters. Each is answered as current PX4 answers it
+    (UNSUPPORTED for what this vehicle does not serve), and none puts a STATUSTEXT in front of the pilot."""
     since = rig.mark()
     rig.gcs.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
     # PROTOCOL_VERSION (300) is deprecated and not in pymavlink's definitions: UNSUPPORTED both ways, as current
@@ -786,6 +786,21 @@ def test_what_qgroundcontrol_asks_on_connecting_is_answered_without_text_to_the_
     rig.ack_for(mavlink.MAV_CMD_REQUEST_MESSAGE, mark, mavlink.MAV_RESULT_ACCEPTED)
     st = rig.expect("SYSTEM_TIME", since=mark)
     assert abs(st.time_unix_usec / 1e6 - time.time()) < 60 and st.time_boot_ms == rig.vehicle.tel.time_usec // 1000
+    # BATTERY_STATUS: not yet known (no supply report), then the pack on the ground, full at 902.88 V.
+    mark = rig.mark()
+    rig.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_BATTERY_STATUS)
+    rig.ack_for(mavlink.MAV_CMD_REQUEST_MESSAGE, mark, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
+    rig.vehicle.tel = replace(rig.vehicle.tel, battery_voltage_V=902.88, battery_current_A=0.0, battery_remaining=1.0,
+                              battery_time_remaining_s=math.inf, battery_temperature_degC=25.0,
+                              battery_charge_state=mavlink.MAV_BATTERY_CHARGE_STATE_OK)
+    mark = rig.mark()
+    rig.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_BATTERY_STATUS)
+    rig.ack_for(mavlink.MAV_CMD_REQUEST_MESSAGE, mark, mavlink.MAV_RESULT_ACCEPTED)
+    bat = rig.expect("BATTERY_STATUS", since=mark)
+    volts = [v for v in bat.voltages if v != 65535] + [v for v in bat.voltages_ext if v != 0]
+    assert sum(volts) == 902880 and volts[:13] == [65534] * 13 and len(volts) == 14  # split as the message says
+    assert bat.battery_remaining == 100 and bat.current_battery == 0 and bat.time_remaining == 0  # 0: not drawing
+    assert bat.charge_state == mavlink.MAV_BATTERY_CHARGE_STATE_OK and bat.temperature == 2500
     mark = rig.mark()
     rig.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 12345)  # a message the vehicle does not have: DENIED, once
     rig.step(20)

@@ -231,6 +231,29 @@ def test_hover_then_land_drive_the_command_protocol_against_the_endpoint():
         assert s.state.armed is False and s.state.landed == "ON_GROUND"
 
 
+def test_watch_shows_the_pack_and_the_endurance_at_the_failure_only_when_it_saw_the_failure_happen():
+    from gcs_tools.telemetry import TelemetryState
+    from gcs_tools.watch import render
+
+    def feed(s, t_ms, minutes, fd):
+        for name, v in (("BAT_V", 856.0), ("BAT_A", 472.0), ("BAT_WH", 10.0), ("BAT_MIN", minutes)):
+            s.update(mavlink.MAVLink_named_value_float_message(t_ms, name.encode(), v))
+        s.update(mavlink.MAVLink_named_value_int_message(t_ms, b"FD_MOTOR", fd))
+
+    s = TelemetryState()
+    s.update(mavlink.MAVLink_battery_status_message(0, 0, 0, 0, [65535] * 10, -1, 10, 360, 98, 1300, 1, [0] * 4))
+    feed(s, 1000, 22.0, 0)
+    feed(s, 2000, 21.0, 1)  # the detector names motor 1: the endurance then is kept
+    feed(s, 5000, 20.5, 1)
+    lines = render(s)
+    assert "battery 98% OK   856.0 V 472.0 A 404.0 kW   used 0.010 kWh   hover endurance 20.5 min" in lines
+    assert "hover endurance at the failure 21.0 min, now 20.5 min (3.0 s later)" in lines
+    late = TelemetryState()
+    feed(late, 5000, 20.5, 1)  # connected after the failure: nothing to call "at the failure"
+    assert late.endurance_at_failure_min is None and not any("at the failure" in ln for ln in render(late))
+    assert "battery -" in render(TelemetryState())
+
+
 def test_watch_redraws_plain_frames_off_a_terminal_and_ansi_frames_on_one():
     import io
 
@@ -460,7 +483,19 @@ def test_report_of_the_recorded_flight_gives_finite_table5_metrics(flight, capsy
     w = json.loads(capsys.readouterr().out)
     assert w["samples"] < m["samples"] and math.isfinite(w["rmse"]["sum"])
     assert gcs_main(["report", str(flight.tlog)]) == 0
-    assert "RMSE with zero references" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "RMSE with zero references" in text and "lost to the failure" in text
+
+
+def test_report_of_the_recorded_flight_gives_the_energy_before_and_after_the_failure(flight, capsys):
+    """Case 3's failure (motor 1 to 33%) from a full pack: 404 kW of healthy hover before it, more after."""
+    assert gcs_main(["report", str(flight.tlog), "--json"]) == 0
+    e = json.loads(capsys.readouterr().out)["energy"]
+    assert e["power_before_kW"] == pytest.approx(404.2, rel=0.02)  # 6 P_h / motor_efficiency
+    assert e["power_after_kW"] > e["power_before_kW"]
+    assert e["endurance_before_min"] == pytest.approx(21.1, abs=0.3)  # 150 kWh at 426 kW from the cells
+    assert 0.0 < e["endurance_lost_min"] < 2.0 and e["endurance_after_min"] < e["endurance_before_min"]
+    assert 0.5e3 < e["energy_used_Wh"] < 1.5e3  # about 9 s at 400-430 kW
 
 
 def test_plot_writes_the_papers_figures(flight, capsys):
@@ -478,6 +513,10 @@ def test_watch_once_prints_mode_and_rotor_speeds(flight, capsys):
     assert "mode LOITER" in out and "ARMED" in out and "landed IN_AIR" in out
     speeds = next(ln for ln in out.splitlines() if ln.startswith("speed rad/s")).split()[2:]
     assert len(speeds) == 6 and all(40.0 < float(v) < 130.0 for v in speeds)
+    bat = next(ln for ln in out.splitlines() if ln.startswith("battery")).split()
+    assert 95 <= int(bat[1].rstrip("%")) <= 100 and bat[2] == "OK" and bat[4] == "V", bat
+    assert 800.0 < float(bat[3]) < 903.0 and 380.0 < float(bat[7]) < 450.0, bat  # sagging under ~420 kW
+    assert "hover endurance at the failure" not in out  # connected after it: no "at the failure" to show
     assert "detected failure: motor 1" in out
 
 

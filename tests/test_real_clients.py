@@ -261,6 +261,12 @@ def test_mavproxy_connects_shows_and_sets_params_arms_takes_off_and_changes_mode
             mon.wait_for(lambda m: abs(m.rel_alt_m() - TAKEOFF_ALT_M) < ALT_TOL_M, 10, "at the takeoff altitude")
             t_hover = time.monotonic()
 
+            # `bat`: MAVProxy's battery module shows BATTERY_STATUS's remaining charge (a full pack: 100%). Its
+            # per-cell line needs `set numcells N` with N <= 50, and its status-bar voltage ArduPilot's
+            # BATT_MONITOR parameter: neither fits a 216-cell pack (docs/clients.md).
+            at = mp.send("bat")
+            assert int(mp.expect(r"Flight battery:\s+(\d+)%", 10, at).group(1)) >= 99
+
             # `mode LAND`: MAVProxy 1.8.x passes pymavlink's px4_map tuple to set_mode(), which packs it as a float
             # and fails inside MAVProxy before anything is sent (docs/clients.md). Accept either outcome, so the
             # test keeps passing once MAVProxy is fixed.
@@ -400,17 +406,21 @@ async def mavsdk_session(port: int, takeoff_alt_m: float, fail_power: float, wai
         fail, info = FailureAsync(system), InfoAsync(system)
         tasks = [asyncio.create_task(state.follow(name, getattr(tel, f"subscribe_{name}")()))
                  for name in ("position", "home", "attitude_euler", "attitude_quaternion", "armed", "in_air",
-                              "landed_state", "flight_mode", "health", "status_text", "velocity_ned")]
+                              "landed_state", "flight_mode", "health", "status_text", "velocity_ned", "battery")]
         try:
             obs["version"] = _plain(await info.get_version())
             await state.until(lambda v: all(k in v for k in ("position", "attitude_euler", "attitude_quaternion",
-                                                            "armed", "in_air", "flight_mode", "health")),
+                                                            "armed", "in_air", "flight_mode", "health", "battery")),
                               wait_s, "first telemetry")
+            # Until its first BATTERY_STATUS MAVSDK takes the battery off SYS_STATUS (function UNKNOWN, and the
+            # field's "unknown" 65535 mV read as 65.5 V): BATTERY_STATUS comes at 1 Hz (docs/clients.md).
+            obs["battery_first"] = _plain(state.values["battery"])
+            await state.until(lambda v: v["battery"].battery_function.name == "ALL", wait_s, "BATTERY_STATUS")
             await state.until(lambda v: v["health"].is_armable, wait_s, "health.is_armable")
             v = state.values
             stage("telemetry", position=v["position"], attitude_euler=v["attitude_euler"],
                   attitude_quaternion=v["attitude_quaternion"], armed=v["armed"], in_air=v["in_air"],
-                  flight_mode=v["flight_mode"], health=v["health"], home=v.get("home"))
+                  flight_mode=v["flight_mode"], health=v["health"], home=v.get("home"), battery=v.get("battery"))
 
             obs["MPC_N_float"] = await par.get_param_float("MPC_N")
             obs["MPC_N_int"] = await _result(par.get_param_int("MPC_N"))
@@ -430,7 +440,7 @@ async def mavsdk_session(port: int, takeoff_alt_m: float, fail_power: float, wai
             await state.until(lambda v: v["flight_mode"] == FlightMode.HOLD, wait_s, "takeoff complete (HOLD)")
             await asyncio.sleep(1.0)  # a second of hover hold
             stage("hover", position=state.values["position"], attitude_euler=state.values["attitude_euler"],
-                  velocity_ned=state.values.get("velocity_ned"))
+                  velocity_ned=state.values.get("velocity_ned"), battery=state.values.get("battery"))
 
             obs["set_SYS_FAILURE_EN"] = await _result(par.set_param_float("SYS_FAILURE_EN", 1.0))
             obs["set_SYS_FAIL_PWR"] = await _result(par.set_param_float("SYS_FAIL_PWR", fail_power))
@@ -519,6 +529,16 @@ def test_mavsdk_connects_reads_telemetry_arms_takes_off_injects_a_motor_failure_
     assert math.hypot(q["w"], q["x"], q["y"], q["z"]) == pytest.approx(1.0, abs=1e-4)
     assert tel["armed"] is False and tel["in_air"] is False and tel["flight_mode"] == "MANUAL"
     assert all(tel["health"].values()), tel["health"]
+
+    # The pack (BATTERY_STATUS): full on the ground, and in the hover its voltage sags and charge is drawn.
+    ground_bat, hover_bat = tel["battery"], stages["hover"]["battery"]
+    print(f"\nMAVSDK battery on the ground {ground_bat}, hovering {hover_bat}")
+    assert ground_bat is not None and hover_bat is not None, obs["stages"]
+    # From BATTERY_STATUS (function ALL), never from SYS_STATUS, whose voltage field cannot hold 903 V.
+    assert ground_bat["id"] == 0 and ground_bat["battery_function"] == "ALL" and ground_bat["remaining_percent"] >= 99
+    assert ground_bat["voltage_v"] == pytest.approx(216 * 4.18, rel=0.01)  # at rest: the open-circuit voltage
+    assert hover_bat["voltage_v"] < 0.97 * ground_bat["voltage_v"]  # the sag under about 400 kW
+    assert hover_bat["capacity_consumed_ah"] > ground_bat["capacity_consumed_ah"]
 
     # Parameters: floats work; the int call reports WRONG_TYPE (every parameter is REAL32, docs/gcs.md section 6).
     assert obs["MPC_N_float"] == PAPER_MPC_N

@@ -47,6 +47,7 @@ from autopilot.vehicle_api import CommandOutcome, VehicleAPI, VehicleTelemetry
 
 _log = logging.getLogger("autopilot.gcs")
 
+_RETRY_EMPTY_US = 100_000  # a stream that built nothing is asked again after 0.1 s of simulated time
 _STATUS_POLL_US = 20_000  # telemetry is read at least every 20 ms sim time to report state changes
 #: Messages a ground station asks for on connecting that this vehicle does not serve (ids: pymavlink 2.4.50
 #: has no definitions for them): PROTOCOL_VERSION 300, COMPONENT_INFORMATION 395, COMPONENT_METADATA 397.
@@ -370,6 +371,14 @@ class GcsEndpoint:
                     except Exception as exc:  # noqa: BLE001 - a bad value in one stream must not stop the others
                         self._handler_error(f"stream {msg_id}", exc)
                         built[msg_id] = []
+            if not built[msg_id] and msg_id != mavlink.MAVLINK_MSG_ID_HEARTBEAT and tel is not None:
+                # Nothing to say yet (BATTERY_STATUS before the first supply report): ask again soon rather
+                # than a whole period later, so a client hears the pack within _RETRY_EMPTY_US of it being known
+                # (MAVSDK reads the battery off SYS_STATUS until the first BATTERY_STATUS).
+                retry = now + _RETRY_EMPTY_US
+                if retry < lk.next_due_us.get(msg_id, retry):
+                    lk.next_due_us[msg_id] = retry
+                    self._earliest_due_us = min(self._earliest_due_us, retry)
             for msg in built[msg_id]:
                 lk.send(msg)
 
@@ -412,7 +421,10 @@ class GcsEndpoint:
             tel = self._fetch_telemetry()
             if tel is None:
                 return final(mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "request message: no telemetry now")
-            return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), self._build_stream(msg_id, tel)
+            built = self._build_stream(msg_id, tel)
+            if not built:  # a stream with nothing to say yet (BATTERY_STATUS before the first supply report)
+                return final(mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
+            return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), built
         if msg_id in _NOT_SERVED:
             # PROTOCOL_VERSION (deprecated, not in pymavlink's definitions) and the component metadata (a
             # general metadata file over MAVLink FTP) are not served: UNSUPPORTED, as the command protocol

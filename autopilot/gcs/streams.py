@@ -320,6 +320,9 @@ class StreamDef:
 
 STREAMS: tuple[StreamDef, ...] = (
     StreamDef(mavlink.MAVLINK_MSG_ID_HEARTBEAT, None, 1.0, heartbeat),
+    # BATTERY_STATUS before SYS_STATUS: a client that takes the battery from SYS_STATUS until it has heard a
+    # BATTERY_STATUS (MAVSDK) hears it first.
+    StreamDef(mavlink.MAVLINK_MSG_ID_BATTERY_STATUS, "GCS_RATE_BAT", 0.0, battery_status),
     StreamDef(mavlink.MAVLINK_MSG_ID_SYS_STATUS, "GCS_RATE_STATUS", 0.0, sys_status),
     StreamDef(mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, "GCS_RATE_STATUS", 0.0, extended_sys_state),
     StreamDef(mavlink.MAVLINK_MSG_ID_ATTITUDE, "GCS_RATE_ATT", 0.0, attitude),
@@ -333,6 +336,5 @@ STREAMS: tuple[StreamDef, ...] = (
     StreamDef(mavlink.MAVLINK_MSG_ID_NAMED_VALUE_INT, "GCS_RATE_ESC", 0.0, named_value_ints),
     StreamDef(mavlink.MAVLINK_MSG_ID_HOME_POSITION, "GCS_RATE_HOME", 0.0, home_position),
     StreamDef(mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, None, 1.0, system_time),
-    StreamDef(mavlink.MAVLINK_MSG_ID_BATTERY_STATUS, "GCS_RATE_BAT", 0.0, battery_status),
 )
 """Every stream, in the order the messages of one poll are sent."""
