@@ -63,7 +63,7 @@ def run_suite(preset: str, duration_s: float | None = None, log=print) -> Suite:
         results[(case, ctl, plant)] = res
         mets[(case, ctl, plant)] = m
         log(f"  {preset:>10} {case:>5} {ctl:>4} {plant:>9}: rmse sum {m['rmse']['sum']:.4f} "
-            f"peak {m['peak_motor_power_pct']:.1f}% recovered {m['recovered']} ({m['wall_s']:.1f} s)")
+            f"peak {m['peak_motor_power_eq10_pct']:.1f}% (eq. 10) recovered {m['recovered']} ({m['wall_s']:.1f} s)")
     return Suite(preset, results, mets)
 
 
@@ -84,14 +84,65 @@ def _table5(s: Suite) -> list[str]:
         lines.append(f"| {label} | " + " | ".join(fn(c, k) for c, k in cols) + " |")
 
     row("peak power rotor (paper)", lambda c, k: paper(c, k)["peak_rotor"])
-    row("peak power rotor (ours)", lambda c, k: TAGS[s.metrics[_key(c, k)]["peak_power_motor"] - 1])
+    row("**peak power rotor, eq. (10) (ours)**", lambda c, k: TAGS[s.metrics[_key(c, k)]["peak_power_eq10_motor"] - 1])
     row("peak motor power % (paper)", lambda c, k: f"{paper(c, k)['peak_pct']:.1f}")
-    row("peak motor power % (ours)", lambda c, k: f"{s.metrics[_key(c, k)]['peak_motor_power_pct']:.1f}")
+    row("**peak motor power %, eq. (10) (ours)**",
+        lambda c, k: f"{s.metrics[_key(c, k)]['peak_motor_power_eq10_pct']:.1f}")
+    row("peak shaft power I_p u n % (ours; cap 200, assumed)",
+        lambda c, k: f"{s.metrics[_key(c, k)]['peak_motor_power_pct']:.1f} "
+                     f"({TAGS[s.metrics[_key(c, k)]['peak_power_motor'] - 1]})")
     for label, pk, ok in [("V_x", "vx", "vx_m_s"), ("V_y", "vy", "vy_m_s"), ("V_z", "vz", "vz_m_s"),
                           ("pitch rate", "pitch", "pitch_rate_deg_s"), ("roll rate", "roll", "roll_rate_deg_s"),
                           ("yaw rate", "yaw", "yaw_rate_deg_s"), ("Sum", "sum", "sum")]:
         row(f"{label} (paper)", lambda c, k, pk=pk: f"{paper(c, k)[pk]:.4f}")
         row(f"**{label} (ours)**", lambda c, k, ok=ok: f"{s.metrics[_key(c, k)]['rmse'][ok]:.4f}")
+    return lines
+
+
+#: The channels a motor failure drives (Table 5's x1..x3 and the roll rate); the gust drives the pitch rate.
+FAILURE_CHANNELS = ("vx_m_s", "vy_m_s", "vz_m_s", "roll_rate_deg_s")
+_CHANNELS = (("V_x", "vx", "vx_m_s"), ("V_y", "vy", "vy_m_s"), ("V_z", "vz", "vz_m_s"),
+             ("pitch rate", "pitch", "pitch_rate_deg_s"), ("roll rate", "roll", "roll_rate_deg_s"),
+             ("yaw rate", "yaw", "yaw_rate_deg_s"))
+
+
+def adaptive_gain(a: dict, c: dict) -> dict:
+    """How much the adaptive MPC lowers case 3's RMSE against the conventional one, per channel and summed.
+    ``a``, ``c``: Table 5 RMSE dicts keyed as ``sitl.metrics`` (vx_m_s, ..., sum). Returns, per key and for
+    ``failure_sum`` (the sum over FAILURE_CHANNELS), ``(ampc, mpc, lower_pct)`` with lower_pct = 100 (mpc -
+    ampc) / mpc (positive: the adaptive one is better; None when the MPC's value is 0)."""
+    out = {}
+    for key in [k for _, _, k in _CHANNELS] + ["sum", "failure_sum"]:
+        va = sum(a[k] for k in FAILURE_CHANNELS) if key == "failure_sum" else a[key]
+        vc = sum(c[k] for k in FAILURE_CHANNELS) if key == "failure_sum" else c[key]
+        out[key] = (va, vc, 100.0 * (vc - va) / vc if vc else None)
+    return out
+
+
+def _paper_rmse(case_key: str) -> dict:
+    p = PAPER_TABLE5[case_key]
+    return {k: p[pk] for _, pk, k in _CHANNELS} | {"sum": p["sum"]}
+
+
+def _per_channel(s: Suite) -> list[str]:
+    """Case 3, AMPC against MPC, channel by channel, for the paper's Table 5 and for this run."""
+    paper = adaptive_gain(_paper_rmse("case3"), _paper_rmse("case3_mpc"))
+    ours = adaptive_gain(s.metrics[_key("case3")]["rmse"], s.metrics[_key("case3", "mpc")]["rmse"])
+    lines = ["Case 3 (motor 1 at 33%), RMSE of the adaptive (AMPC) and the conventional MPC per Table 5 channel, "
+             "and how much lower the adaptive one is (positive: better). *Failure-driven* is the sum over V_x, V_y, "
+             "V_z and the roll rate, the channels the failure excites; the pitch rate is the gust's (the same for "
+             "both controllers) and the yaw rate comes from how yaw is produced, which the paper does not publish.",
+             "", "| channel | paper AMPC | paper MPC | paper lower % | ours AMPC | ours MPC | ours lower % |",
+             "|---|---|---|---|---|---|---|"]
+
+    def pct(x):
+        return "-" if x is None else f"{x:+.1f}"
+
+    for label, key in [(lb, k) for lb, _, k in _CHANNELS] + [("Sum (paper's metric)", "sum"),
+                                                           ("**failure-driven sum**", "failure_sum")]:
+        pa, pc, pl = paper[key]
+        oa, oc, ol = ours[key]
+        lines.append(f"| {label} | {pa:.4f} | {pc:.4f} | {pct(pl)} | {oa:.4f} | {oc:.4f} | {pct(ol)} |")
     return lines
 
 
@@ -120,11 +171,25 @@ def _claims(s: Suite) -> list[tuple[str, bool, str]]:
     d16 = float(np.max(np.abs(n[:, 0] - n[:, 5])))
     out.append(("fig5: rotors 1 (FR) and 6 (RL) stay together", d16 < 2.0,
                 f"max abs(n1 - n6) = {d16:.2f} rad/s (final {abs(n[-1, 0] - n[-1, 5]):.3f} rad/s)"))
+    g = adaptive_gain(m[_key("case3")]["rmse"], m[_key("case3", "mpc")]["rmse"])
+    gp = adaptive_gain(_paper_rmse("case3"), _paper_rmse("case3_mpc"))
+    out.append(("Adaptive beats conventional MPC on case 3's failure-driven channels (V_x + V_y + V_z + roll rate; "
+                f"paper: {gp['failure_sum'][2]:.1f}% lower)", g["failure_sum"][2] > 0,
+                f"{g['failure_sum'][0]:.4f} vs {g['failure_sum'][1]:.4f}: {g['failure_sum'][2]:+.1f}% "
+                f"(at least the paper's margin: {g['failure_sum'][2] >= gp['failure_sum'][2]})"))
+    for label, _, key in _CHANNELS:
+        a, c, lower = g[key]
+        pa, pc, plower = gp[key]
+        if lower is None or plower is None:
+            continue
+        out.append((f"Case 3 {label}: adaptive {'lower' if plower > 0 else 'higher'} than conventional, as in the "
+                    f"paper ({plower:+.1f}%)", (lower > 0) == (plower > 0), f"{a:.4f} vs {c:.4f}: {lower:+.1f}%"))
     a3, c3 = m[_key("case3")]["rmse"]["sum"], m[_key("case3", "mpc")]["rmse"]["sum"]
     out.append(("Adaptive beats conventional MPC on case 3 (paper: 8.77% lower RMSE sum)", a3 < c3,
                 f"AMPC {a3:.4f} vs MPC {c3:.4f}: {100 * (1 - a3 / c3):.2f}% lower"))
-    pk = [m[_key(c)]["peak_motor_power_pct"] for c in ("case1", "case2", "case3")]
-    out.append(("Peak motor power grows with severity, case 1 -> 3", pk[0] < pk[1] < pk[2],
+    pk = [m[_key(c)]["peak_motor_power_eq10_pct"] for c in ("case1", "case2", "case3")]
+    out.append(("Peak motor power (eq. 10) grows with severity, case 1 -> 3 (paper 108.9, 131.4, 158.1%)",
+                pk[0] < pk[1] < pk[2],
                 " -> ".join(f"{p:.1f}%" for p in pk)))
     vz = [m[_key(c)]["rmse"]["vz_m_s"] for c in ("case1", "case2", "case3")]
     out.append(("V_z oscillation grows with severity, case 1 -> 3", vz[0] < vz[1] < vz[2],
@@ -143,8 +208,9 @@ def _claims(s: Suite) -> list[tuple[str, bool, str]]:
                 max(rr) < 0.1 * r3["roll_rate_deg_s"] and max(yy) < 0.1 * r3["yaw_rate_deg_s"],
                 f"roll-rate RMSE {rr[0]:.4f}, {rr[1]:.4f} (case 3 {r3['roll_rate_deg_s']:.4f}); yaw-rate RMSE "
                 f"{yy[0]:.4f}, {yy[1]:.4f} (case 3 {r3['yaw_rate_deg_s']:.4f}) deg/s"))
-    p6 = m[_key("case6")]["peak_power_motor"]
-    out.append(("Case 6: the front-left rotor works hardest", p6 == 2, f"peak power on motor {p6} ({TAGS[p6 - 1]})"))
+    p6 = m[_key("case6")]["peak_power_eq10_motor"]
+    out.append(("Case 6: the front-left rotor works hardest", p6 == 2,
+                f"peak power (eq. 10) on motor {p6} ({TAGS[p6 - 1]})"))
     rt = m[_key("case3")]["wall_s"]
     out.append(("A 20 s run with the nonlinear model faster than real time (paper: 12 s in MATLAB)",
                 m[_key("case3")]["realtime_factor"] > 1.0, f"case 3: {rt:.2f} s wall"))
@@ -226,8 +292,19 @@ def _model_spread() -> dict:
     return {"A_rel": float(dA), "failed_rotor_slope_ratio": float(slope), "B_rel": float(dB)}
 
 
+def _peak_distance(s: Suite) -> str:
+    """The largest distance, in points, between our eq. (10) peaks and the paper's over Table 5's columns."""
+    cols = [("case1", "ampc"), ("case2", "ampc"), ("case3", "ampc"), ("case3", "mpc"), ("case4", "ampc"),
+            ("case5", "ampc"), ("case6", "ampc")]
+    d = [abs(s.metrics[_key(c, k)]["peak_motor_power_eq10_pct"]
+             - PAPER_TABLE5["case3_mpc" if (c, k) == ("case3", "mpc") else c]["peak_pct"]) for c, k in cols]
+    return f"within {max(d):.1f} points of the paper's peak power (eq. 10) in every Table 5 column"
+
+
 def _discussion(suites: list[Suite]) -> list[str]:
     sp = _model_spread()
+    by = {s.preset: s for s in suites}
+    cal = f" (with it our peaks are {_peak_distance(by['calibrated'])})" if "calibrated" in by else ""
     lines = ["## Why our numbers differ from the paper's", ""]
     lines += [
         "- **The plant is a reconstruction.** The paper publishes masses, inertias, the hover speed and the "
@@ -236,8 +313,10 @@ def _discussion(suites: list[Suite]) -> list[str]:
         "on the paper's plant, not ours.",
         "- **With Table 4 exactly the controller is much more aggressive than the paper's.** Its 20 ms horizon "
         "with Q = 20000^2 on the rates cancels the gust's pitch rate in a fraction of a second, so our RMSE sums are "
-        "well below the paper's and the motors touch the 200% peak-power cap in every case (the paper: 108.9% to "
-        "158.1%). The `calibrated` preset softens the pitch/roll-rate weights and shows the paper's power trend.",
+        "well below the paper's and some rotor sits at its input limit (the shaft power I_p u n then reads the "
+        "assumed 200% cap) in every case; Table 5 above gives the peaks by the paper's eq. (10) beside the paper's "
+        "108.9-158.1%. The `calibrated` preset softens the pitch/roll-rate weights and shows the paper's power "
+        f"trend{cal}.",
         f"- **Adaptation gains little on our model.** From rho = 1 to rho = 3 the continuous A changes by "
         f"{100 * sp['A_rel']:.1f}% (Frobenius norm) and B by {100 * sp['B_rel']:.1f}% (u enters the spin equation "
         "and the yaw reaction with constant gains); what changes is the failed rotor's column (its thrust and moment "
@@ -273,7 +352,9 @@ def write_report(suites: list[Suite], docs: Path, command: str) -> Path:
         f"Generated by `{command}` on {time.strftime('%Y-%m-%d')} ({platform.machine()}, Python "
         f"{platform.python_version()}). Every number below is measured by that run; the paper's are quoted from "
         "its Table 5 and text. RMSE as in Table 5: zero references over the whole 20 s run, speeds in m/s, "
-        "rates in deg/s, Sum = the plain sum of the six.",
+        "rates in deg/s, Sum = the plain sum of the six. Peak motor power as the paper defines it, eq. (10): the "
+        "power the rotor absorbs at its speed, 100 (n / n_h)^3 % of hover power; the shaft power I_p u n is given "
+        "beside it, labelled (it reads the assumed 200% cap whenever a rotor saturates at or above hover speed).",
         "",
         "Two controller presets are reported: `paper` is Table 4 exactly; `calibrated` scales the pitch- and "
         "roll-rate weights by 0.003 (see `autopilot/presets/calibrated.toml` and `bench/calibrate.py`). The paper's "
@@ -298,15 +379,16 @@ def write_report(suites: list[Suite], docs: Path, command: str) -> Path:
                   "LQR baseline (autopilot/lqr.py: the same model at the failure trim, Table 4's Q and R on an "
                   "infinite horizon, the same eq. (15) references and eq. (14) clipping, no constraint in the gain), "
                   "each selected with `--controller` (docs/controllers.md).", "",
-                  "| case | controller | RMSE sum | peak power % (motor) | max abs Vy m/s | altitude loss m | settle s "
-                  "| recovered |", "|---|---|---|---|---|---|---|---|"]
+                  "| case | controller | RMSE sum | peak power %, eq. (10) (motor) | max abs Vy m/s | altitude loss m "
+                  "| settle s | recovered |", "|---|---|---|---|---|---|---|---|"]
         for c in CASES:
             for k in CONTROLLERS:
                 m = s.metrics[(c, k, "nonlinear")]
                 st = "-" if m["settle_time_s"] is None else f"{m['settle_time_s']:.2f}"
-                lines.append(f"| {c} | {k.upper()} | {m['rmse']['sum']:.4f} | {m['peak_motor_power_pct']:.1f} "
-                             f"({TAGS[m['peak_power_motor'] - 1]}) | {m['max_abs_vy_m_s']:.3f} | "
+                lines.append(f"| {c} | {k.upper()} | {m['rmse']['sum']:.4f} | {m['peak_motor_power_eq10_pct']:.1f} "
+                             f"({TAGS[m['peak_power_eq10_motor'] - 1]}) | {m['max_abs_vy_m_s']:.3f} | "
                              f"{m['altitude_loss_m']:.3f} | {st} | {m['recovered']} |")
+        lines += ["", "### Adaptive against conventional MPC, per channel", ""] + _per_channel(s)
         lines += ["", "### Energy and hover endurance", ""] + _energy(s)
         lines += ["", "### The paper's claims", "", "| claim | holds | evidence |", "|---|---|---|"]
         for claim, ok, ev in _claims(s):

@@ -201,4 +201,5 @@ def run_closed_loop(
         statuses=tuple(statuses),
         electrical_power_W=PEL,
         battery=run_summary(pl.battery, soc_start),
+        hover_speed_rad_s=plant_airframe.hover_speed_rad_s,
     )

@@ -50,6 +50,8 @@ class RunResult:
     #: Electrical power the battery delivered over each step, W (K,), and the pack at the start and the end.
     electrical_power_W: np.ndarray | None = None
     battery: dict | None = None  # sitl.battery.run_summary
+    #: The airframe's hover speed n_h, rad/s: motor power by the paper's eq. (10), 100 (n / n_h)^3 % of hover.
+    hover_speed_rad_s: float | None = None
 
 
 def _settle_time(t: np.ndarray, x: np.ndarray) -> float:
@@ -102,6 +104,17 @@ def energy_metrics(r: RunResult) -> dict | None:
             "endurance_lost_min": lost}
 
 
+def _eq10_peak(r: RunResult) -> dict:
+    """Peak motor power as the paper defines it, eq. (10): P = C_p rho_p n^3 D^5, i.e. the power the rotor absorbs
+    at its speed, 100 (n / n_h)^3 % of hover power (our shaft power I_p u n differs from it while a rotor
+    accelerates, and reads the assumed 200% cap whenever a rotor saturates at or above hover speed)."""
+    if not r.hover_speed_rad_s:
+        return {"peak_motor_power_eq10_pct": None, "peak_power_eq10_motor": None}
+    pct = 100.0 * (np.asarray(r.x[:, X_ROTOR], dtype=float) / r.hover_speed_rad_s) ** 3
+    k, i = np.unravel_index(np.argmax(pct), pct.shape)
+    return {"peak_motor_power_eq10_pct": float(pct[k, i]), "peak_power_eq10_motor": int(i) + 1}
+
+
 def metrics(r: RunResult) -> dict:
     """The paper's Table 5 metrics plus recovery figures (JSON-able)."""
     x = r.x
@@ -131,6 +144,7 @@ def metrics(r: RunResult) -> dict:
         "rmse": rmse,
         "peak_motor_power_pct": float(r.power_pct[peak_idx]),
         "peak_power_motor": int(peak_idx[1]) + 1,
+        **_eq10_peak(r),
         "max_abs_vx_m_s": float(np.max(np.abs(x[:, X_VX]))),
         "max_abs_vy_m_s": float(np.max(np.abs(x[:, X_VY]))),
         "max_abs_vz_m_s": float(np.max(np.abs(x[:, X_VZ]))),

@@ -402,7 +402,7 @@ class PlantProcess:
             u_max_ctrl=np.asarray(r["u_max"]), power_pct=np.asarray(r["power_pct"]), rho=np.full(K, np.nan),
             ref=nan, solve_s=np.array([]), step_s=np.array([]), wall_s=0.0, qp_failures=-1, fallback_steps=-1,
             electrical_power_W=np.asarray(r["elec_W"]),
-            battery=run_summary(self.plant.battery, self._soc_start),
+            battery=run_summary(self.plant.battery, self._soc_start), hover_speed_rad_s=self.af.hover_speed_rad_s,
         )
         m = metrics(res)
         for k in ("qp_failures", "fallback_steps", "solve_ms"):
