@@ -559,6 +559,22 @@ def test_set_message_interval_changes_a_stream_rate_in_sim_time(rig: Rig) -> Non
     rig.ack_for(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, since, mavlink.MAV_RESULT_DENIED)
 
 
+def test_an_interval_message_interval_cannot_carry_back_is_refused_before_the_ack(rig: Rig) -> None:
+    """Issue 13: 1e30 us was ACCEPTED, then GET_MESSAGE_INTERVAL was ACKed with no MESSAGE_INTERVAL after it."""
+    att = mavlink.MAVLINK_MSG_ID_ATTITUDE
+    for bad in (1e30, 2.0**31, math.inf, math.nan, -5.0):
+        since = rig.mark()
+        rig.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, bad)
+        rig.ack_for(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, since, mavlink.MAV_RESULT_DENIED)
+    since = rig.mark()
+    rig.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, 2.0**31 - 128)  # the largest float32 below 2^31
+    rig.ack_for(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, since, mavlink.MAV_RESULT_ACCEPTED)
+    since = rig.mark()
+    rig.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, att)
+    assert rig.expect("MESSAGE_INTERVAL", since=since).interval_us == 2**31 - 128
+    assert rig.ep.stats.handler_errors == 0
+
+
 def test_rate_parameter_sets_the_default_rate(rig: Rig) -> None:
     assert rig.ep.params.set("GCS_RATE_ATT", 5.0).ok
     rig.step(2)
@@ -819,3 +835,83 @@ def test_system_time_streams_at_1_hz(rig: Rig) -> None:
     rig.step(400, dt=0.01)  # 4 s of sim time
     n = len(rig.collect("SYSTEM_TIME", since))
     assert 3 <= n <= 5
+
+
+_INT_TYPES = (mavlink.MAV_PARAM_TYPE_UINT8, mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_UINT16,
+              mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_UINT32, mavlink.MAV_PARAM_TYPE_INT32)
+
+
+def _set_as_the_endpoint_does(store, name: str, raw: float, ptype: int):
+    """The endpoint's PARAM_SET path without the socket: decode by the claimed type, then the store's checks."""
+    from autopilot.gcs.param_protocol import decode_param_set_value
+
+    value, reason = decode_param_set_value(store, name, raw, ptype)
+    return (False, reason) if value is None else (store.set(name, value).ok, "")
+
+
+def test_nan_and_inf_under_every_integer_type_are_refused_for_every_parameter():
+    """Issue 13: NaN or inf sent as UINT8/16 read as 0 and as INT32 as 2143289344 by their bytes."""
+    from autopilot.tunables import default_store
+
+    store = default_store()
+    before = {n: store.get(n) for n in store.names()}
+    for name in store.names():
+        for ptype in _INT_TYPES:
+            for raw in (math.nan, math.inf, -math.inf):
+                ok, reason = _set_as_the_endpoint_does(store, name, raw, ptype)
+                assert not ok and "not finite" in reason, (name, ptype, raw)
+    assert {n: store.get(n) for n in store.names()} == before
+
+
+def test_a_float_under_a_narrow_integer_type_is_not_read_off_its_low_bytes():
+    """0.5 as UINT8 has a zero low byte: it is neither a bytewise UINT8 (its other bytes are not zero) nor an
+    integer, so it is refused; MAVProxy's C-cast 1.0 as UINT8 is 1, not the 0 of its low byte."""
+    from autopilot.tunables import default_store
+
+    store = default_store()
+    old = store.get("GCS_RATE_ATT")
+    ok, reason = _set_as_the_endpoint_does(store, "GCS_RATE_ATT", 0.5, mavlink.MAV_PARAM_TYPE_UINT8)
+    assert not ok and "not a UINT8 value" in reason and store.get("GCS_RATE_ATT") == old
+    assert _set_as_the_endpoint_does(store, "GCS_RATE_ATT", 1.0, mavlink.MAV_PARAM_TYPE_UINT8)[0]
+    assert store.get("GCS_RATE_ATT") == 1.0
+    bytewise_7 = struct.unpack("<f", struct.pack("<I", 7))[0]  # QGC / MAVSDK: the integer in the float's bytes
+    assert _set_as_the_endpoint_does(store, "GCS_RATE_ATT", bytewise_7, mavlink.MAV_PARAM_TYPE_UINT8)[0]
+    assert store.get("GCS_RATE_ATT") == 7.0
+
+
+def test_ten_thousand_random_parameter_sets_leave_every_value_finite_and_in_range():
+    from autopilot.tunables import default_store
+
+    store = default_store()
+    rng = np.random.default_rng(13)
+    names = list(store.names())
+    types = (mavlink.MAV_PARAM_TYPE_REAL32, *_INT_TYPES, mavlink.MAV_PARAM_TYPE_REAL64)
+    accepted = 0
+    for _ in range(10_000):
+        name = names[rng.integers(len(names))]
+        kind = rng.integers(4)
+        if kind == 0:  # any 32-bit pattern as the float: NaNs, infinities, denormals, huge values
+            raw = struct.unpack("<f", struct.pack("<I", int(rng.integers(2**32))))[0]
+        elif kind == 1:  # a plausible number
+            raw = float(rng.normal(0.0, 10.0 ** rng.integers(-3, 7)))
+        elif kind == 2:  # a small integer
+            raw = float(rng.integers(-300, 300))
+        else:
+            raw = (math.nan, math.inf, -math.inf, 0.0, -0.0, 1e38)[rng.integers(6)]
+        ok, _ = _set_as_the_endpoint_does(store, name, raw, int(types[rng.integers(len(types))]))
+        accepted += ok
+    for name in names:
+        d, v = store.definition(name), store.get(name)
+        assert math.isfinite(v) and d.min <= v <= d.max, (name, v)
+        assert not d.is_int or v == int(v), (name, v)
+    assert 100 < accepted < 9_000  # both outcomes were exercised
+
+
+def test_nan_as_uint8_over_the_link_is_refused_with_the_old_value_echoed(rig: Rig) -> None:
+    old = rig.ep.params.get("RC_A16")
+    since = rig.mark()
+    rig.gcs.mav.param_set_send(1, 1, b"RC_A16", math.nan, mavlink.MAV_PARAM_TYPE_UINT8)
+    m = rig.expect("PARAM_VALUE", lambda m: m.param_id == "RC_A16", since)
+    assert m.param_value == pytest.approx(old) and rig.ep.params.get("RC_A16") == old
+    rig.step(2)
+    assert any("RC_A16" in t and "not finite" in t for t in rig.texts(since))

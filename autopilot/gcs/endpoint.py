@@ -47,6 +47,7 @@ from autopilot.vehicle_api import CommandOutcome, VehicleAPI, VehicleTelemetry
 
 _log = logging.getLogger("autopilot.gcs")
 
+_MAX_INTERVAL_US = 2**31 - 1  # MESSAGE_INTERVAL.interval_us is an int32
 _RETRY_EMPTY_US = 100_000  # a stream that built nothing is asked again after 0.1 s of simulated time
 _STATUS_POLL_US = 20_000  # telemetry is read at least every 20 ms sim time to report state changes
 #: Messages a ground station asks for on connecting that this vehicle does not serve (ids: pymavlink 2.4.50
@@ -392,9 +393,9 @@ class GcsEndpoint:
             lk.interval_override_us[msg_id] = -1
         elif as_int(interval) == 0:
             lk.interval_override_us.pop(msg_id, None)
-        elif math.isfinite(interval) and interval > 0:
+        elif math.isfinite(interval) and 0 < interval <= _MAX_INTERVAL_US:
             lk.interval_override_us[msg_id] = max(1, int(round(interval)))
-        else:
+        else:  # refused before the ACK: MESSAGE_INTERVAL's int32 could not carry it back
             return final(mavlink.MAV_RESULT_DENIED, f"set message interval: bad interval {interval:g} us")
         lk.next_due_us.pop(msg_id, None)
         return final(mavlink.MAV_RESULT_ACCEPTED)

@@ -9,6 +9,7 @@ Counters: not_for_us, param_sets_accepted, param_sets_refused.
 
 from __future__ import annotations
 
+import math
 import struct
 from collections import deque
 from collections.abc import Callable
@@ -40,26 +41,39 @@ def param_value_message(params: ParamStore, index: int) -> mavlink.MAVLink_param
 
 
 def decode_param_set_value(params: ParamStore, name: str, raw: float, param_type: int) -> tuple[float | None, str]:
-    """The value a PARAM_SET of ``name`` means, or (None, reason).
+    """The value a PARAM_SET of ``name`` means, or (None, reason). The store then checks it against the
+    parameter's own declaration (finite, integral for an int parameter, in range), whatever the sender claimed.
 
-    REAL32: the float itself. Integer types: per MAVLink the float's bytes hold the integer
-    (bytewise, PX4/QGC/MAVSDK); some clients C-cast instead (MAVProxy, pymavlink scripts). For
-    parameters whose range lies within +-2**24 the two never collide (a C-cast integer k != 0 has
-    a bit pattern >= 0x3F800000 as an integer, a small bytewise integer is a denormal float), so
-    the bytewise reading is taken if it is in range, else the cast reading.
+    REAL32: the float itself. Integer types: per MAVLink the float's bytes hold the integer (bytewise,
+    PX4/QGC/MAVSDK), the bytes the type does not use being zero; some clients C-cast instead (MAVProxy,
+    pymavlink scripts). The bytewise reading is taken when those unused bytes are zero and the integer is in
+    the parameter's range; otherwise the float itself when it is an integer of the claimed type's range (a
+    C-cast integer k != 0 has a bit pattern >= 0x3F800000, a small bytewise integer is a denormal float, so
+    within +-2**24 the two never collide); anything else is refused. A non-finite float is refused under every
+    type: its bits read as an integer would be a plausible 0 (UINT8/16) or 2143289344 (INT32).
     """
     if param_type == mavlink.MAV_PARAM_TYPE_REAL32:
         return raw, ""
     fmt = PARAM_INT_TYPES.get(param_type)
     if fmt is None:
         return None, f"{name}: param_type {param_type} unsupported"
+    if not math.isfinite(raw):
+        return None, f"{name}: {raw} is not finite"
     bits = struct.pack("<f", raw)
     size = struct.calcsize(fmt)
     bytewise = float(struct.unpack(fmt, bits[:size])[0])
     d = params.definition(name)
-    if d.min <= bytewise <= d.max:
+    if bits[size:] == bytes(4 - size) and d.min <= bytewise <= d.max:
         return bytewise, ""
-    return raw, ""
+    lo, hi = _INT_RANGE[fmt]
+    if raw == int(raw) and lo <= raw <= hi:
+        return raw, ""
+    return None, f"{name}: {raw:g} is not a {_TYPE_NAMES[param_type]} value"
+
+
+_INT_RANGE = {"<B": (0, 2**8 - 1), "<b": (-(2**7), 2**7 - 1), "<H": (0, 2**16 - 1), "<h": (-(2**15), 2**15 - 1),
+              "<I": (0, 2**32 - 1), "<i": (-(2**31), 2**31 - 1)}
+_TYPE_NAMES = {t: mavlink.enums["MAV_PARAM_TYPE"][t].name.removeprefix("MAV_PARAM_TYPE_") for t in PARAM_INT_TYPES}
 
 
 class ParamProtocol:
