@@ -335,6 +335,9 @@ class Commander:
             if status.failed and status.motor != self._status.motor:
                 self._event(now_s, f"motor {status.motor} failure reported: {100 * status.power_fraction:.0f}% left",
                             Severity.WARNING)
+                if self.phase is Phase.SPOOLUP:  # the spool-up check: never lift off on a failed motor
+                    self._to_ground_idle(now_s, f"takeoff aborted: motor {status.motor} failed at spool-up "
+                                                f"({100 * status.power_fraction:.0f}% left); disarm and fix it")
             elif not status.failed and self._status.failed:
                 self._event(now_s, "motor failure cleared", Severity.WARNING)
             self._status = status

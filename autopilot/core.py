@@ -47,7 +47,7 @@ from autopilot.control import Controller, ControlOutput
 from autopilot.scheduler import InputLimits
 from evtol.airframe import Airframe
 from evtol.frames import X_ROTOR
-from evtol.messages import HEALTHY, N_ROTORS, EscElectricalReport, EscTelemetry, FailureStatus, FlightEvent
+from evtol.messages import HEALTHY, N_ROTORS, EscElectricalReport, EscTelemetry, FailureStatus, FlightEvent, Severity
 
 
 @runtime_checkable
@@ -230,9 +230,18 @@ class FlightCore:
                     and cmd.phase in (Phase.TAKEOFF, Phase.HOVER_HOLD)):
                 if cmd.land(t_s).accepted:
                     counters.battery_landings += 1
+        was_armed = cmd.armed
         co = cmd.update(t_s, x, status, self._u_prev)
         if co.events:
             events = [*(events or ()), *co.events]
+        if was_armed and not cmd.armed:
+            clear = getattr(source, "clear_on_disarm", None)  # the fault detector (not a known scenario status)
+            cleared = clear() if clear is not None else ()
+            if cleared:
+                motors = ", ".join(str(m) for m in cleared)
+                events = [*(events or ()), FlightEvent(
+                    t_s, "core", Severity.INFO,
+                    f"disarmed: motor {motors} failure cleared; re-checked when the rotors spool up")]
         u_out = np.empty(N_ROTORS)
         if co.u is not None:
             ctrl = None

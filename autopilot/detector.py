@@ -330,6 +330,15 @@ class FaultDetector:
         self._probing = False
         self._status = HEALTHY
 
+    def clear_on_disarm(self) -> tuple[int, ...]:
+        """The vehicle disarmed: forget the latched motors, as PX4's failure detector clears its motor flags on
+        disarm; a motor still failed is found again when the rotors spool up (the commander then aborts the
+        takeoff). Returns the motors cleared (1..6; empty when none was latched, and nothing changes)."""
+        cleared = tuple(self.estimates)
+        if cleared:
+            self.reset()
+        return cleared
+
     @property
     def status(self) -> FailureStatus:
         """The published status (what the controller is given)."""

@@ -139,3 +139,50 @@ def test_the_core_refuses_objects_that_are_not_controllers_or_status_sources(air
     with pytest.raises(TypeError, match="StatusSource"):
         FlightCore(airframe, FixedController(np.zeros(6)), object())  # type: ignore[arg-type]
     assert KnownStatus().update(0.0, np.zeros(6), None) == HEALTHY
+
+
+def test_a_motor_failure_is_cleared_on_disarm_and_rechecked_at_spool_up(airframe):
+    """Issue 13, item 7 (as PX4: the failure detector's motor flags clear on disarm). Motor 1 fails in a hover
+    and the vehicle lands and disarms: the failure is cleared, so arming is allowed; with the motor still at
+    33% the spool-up finds it again and the takeoff is aborted on the ground; restored, the next takeoff climbs."""
+    from sitl.esc import MotorFailure
+    from sitl.plant_core import NonlinearPlant, PlantConfig
+    from sitl.run import build_controller
+
+    pl = NonlinearPlant(PlantConfig(airframe=airframe, altitude_m=airframe.gear_height_m + 3.0, ground=True))
+    core = FlightCore(airframe, build_controller(airframe, "ampc", "paper"), FaultDetector(airframe))
+    cmd, texts, k = core.commander, [], 0
+
+    def run_until(pred, max_s: float) -> None:
+        nonlocal k
+        for _ in range(int(max_s / 1e-3)):
+            out = core.step(k * 1e-3, pl.design_state(), pl.telemetry())
+            texts.extend(e.text for e in out.events)
+            pl.step(out.u)
+            k += 1
+            if pred():
+                return
+        raise AssertionError(f"not within {max_s} s: phase {cmd.phase}, texts {texts[-6:]}")
+
+    run_until(lambda: k > 1000, 2.0)  # air start, hover hold
+    pl.inject(MotorFailure(1, 0.33, at_s=pl.t_s))
+    run_until(lambda: core.status_source.status.motor == 1, 2.0)
+    assert cmd.land(k * 1e-3).accepted
+    run_until(lambda: not cmd.armed, 30.0)  # touchdown, auto-disarm
+    assert any(t == "disarmed: motor 1 failure cleared; re-checked when the rotors spool up" for t in texts)
+    assert core.status_source.estimates == {}
+    run_until(lambda: not cmd.status.failed, 0.1)
+    assert cmd.arm(k * 1e-3).accepted, "arming after the clear"
+    assert cmd.takeoff(3.0, k * 1e-3).accepted
+    run_until(lambda: cmd.phase is Phase.ARMED_IDLE, 10.0)  # still at 33%: found at spool-up
+    assert any(t.startswith("takeoff aborted: motor 1 failed at spool-up") for t in texts), texts[-5:]
+    assert pl.gear_loads().weight_on_wheels
+    pl.restore(1)
+    run_until(lambda: not cmd.armed, 10.0)  # auto-disarm clears it again
+    run_until(lambda: not cmd.status.failed, 0.1)
+    assert cmd.arm(k * 1e-3).accepted and cmd.takeoff(3.0, k * 1e-3).accepted
+    n_aborts = sum(t.startswith("takeoff aborted") for t in texts)
+    run_until(lambda: cmd.phase is Phase.TAKEOFF, 15.0)  # restored: the spool-up passes, the climb starts
+    up0 = float(pl.design_state()[11])
+    run_until(lambda: float(pl.design_state()[11]) > up0 + 0.5, 5.0)  # climbing
+    assert sum(t.startswith("takeoff aborted") for t in texts) == n_aborts and not cmd.status.failed
