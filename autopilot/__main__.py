@@ -26,7 +26,8 @@ from autopilot.config import PresetError, load_preset, preset_names
 from autopilot.control import CONTROLLER_HELP, ControllerContext, ControllerSpecError, implied_params, make_controller
 from autopilot.core import FlightCore
 from autopilot.detector import DetectorConfig, FaultDetector
-from autopilot.gcs import GcsConfig, GcsEndpoint, LinkConfig
+from autopilot.gcs import GcsEndpoint
+from autopilot.gcs import cli as gcs_cli
 from autopilot.params import config_from_values
 from autopilot.vehicle import AutopilotVehicle
 from evtol.airframe import AirframeError, load_airframe
@@ -44,12 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--preset", default="paper", help=f"controller tuning: {', '.join(preset_names())}")
     ap.add_argument("--controller", default="ampc", help=CONTROLLER_HELP)
     ap.add_argument("--airframe", default=None, help="the autopilot's own airframe TOML (default: the paper's)")
-    ap.add_argument("--gcs-port", type=int, default=14550, help="ground station UDP port we send to (14550)")
-    ap.add_argument("--gcs-bind-port", type=int, default=18570, help="our UDP port for the ground station (18570)")
-    ap.add_argument("--api-port", type=int, default=14540, help="API client (MAVSDK) UDP port we send to (14540)")
-    ap.add_argument("--api-bind-port", type=int, default=14580, help="our UDP port for API clients (14580)")
-    ap.add_argument("--no-gcs", action="store_true", help="no ground-station endpoint")
-    ap.add_argument("--sysid", type=int, default=1, help="MAVLink system id (1..255)")
+    gcs_cli.add_arguments(ap)  # --gcs-port ... --gcs-host, --signing-key-file, --no-gcs, --sysid
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="set a parameter at start (repeatable), e.g. SYS_FAILURE_EN=1")
     ap.add_argument("--reconnect-timeout", type=float, default=math.inf,
@@ -100,9 +96,10 @@ def main(argv: list[str] | None = None) -> int:
     endpoint = None
     if not args.no_gcs:
         # The commander and the detector send their own STATUSTEXTs (phase changes, failures found).
-        cfg = GcsConfig(system_id=args.sysid, auto_statustext=False, links=(
-            LinkConfig("gcs", "127.0.0.1", args.gcs_bind_port, "127.0.0.1", args.gcs_port),
-            LinkConfig("api", "127.0.0.1", args.api_bind_port, "127.0.0.1", args.api_port)))
+        try:
+            cfg = gcs_cli.config_from_args(args, auto_statustext=False)
+        except gcs_cli.GcsOptionError as exc:
+            raise CliError(str(exc)) from None
         try:
             endpoint = GcsEndpoint(vehicle, params, cfg)
         except (OSError, ValueError) as exc:

@@ -60,10 +60,33 @@ def _hover_power_W(airframe: str | None) -> float:
         raise CliError(f"airframe: {exc}") from None
 
 
+def _signing_key(args: argparse.Namespace) -> bytes | None:
+    """The key of ``--signing-key-file`` (None without it); a bad file is a usage error (exit 2)."""
+    from gcs_tools.signing import KeyFileError, load_key_file
+
+    if getattr(args, "signing_key_file", None) is None:
+        return None
+    try:
+        return load_key_file(args.signing_key_file)
+    except KeyFileError as exc:
+        raise CliError(str(exc)) from None
+
+
 def _connect(args: argparse.Namespace, heartbeat_timeout_s: float | None = None):
     from gcs_tools.commands import Session
 
-    return Session.connect(args.port, heartbeat_timeout_s if heartbeat_timeout_s is not None else args.timeout)
+    key = _signing_key(args)
+    s = Session.connect(args.port, heartbeat_timeout_s if heartbeat_timeout_s is not None else args.timeout,
+                        signing_key=key)
+    if getattr(args, "take_over", False):
+        from gcs_tools.commands import take_control
+
+        try:
+            take_control(s, min(args.timeout, 5.0))
+        except BaseException:
+            s.close()
+            raise
+    return s
 
 
 def _say(text: str) -> None:
@@ -151,7 +174,8 @@ def _cmd_params(args: argparse.Namespace) -> int:
 def _cmd_record(args: argparse.Namespace) -> int:
     from gcs_tools.recorder import record
 
-    rep = record(args.port, args.out, csv_path=args.csv, duration_s=args.duration, timeout_s=args.timeout)
+    rep = record(args.port, args.out, csv_path=args.csv, duration_s=args.duration, timeout_s=args.timeout,
+                 signing_key=_signing_key(args))
     _say(rep.summary())
     return 0
 
@@ -261,12 +285,18 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 # -------------------------------------------------------------------------------------------- parser
-def _live(sp: argparse.ArgumentParser, timeout: float) -> None:
+def _live(sp: argparse.ArgumentParser, timeout: float, commands: bool = True) -> None:
     sp.add_argument("--port", type=_port, default=14550,
                     help="UDP port to listen on, 127.0.0.1 only (default 14550, the autopilot's GCS link; "
                          "14540 is its API link)")
     sp.add_argument("--timeout", type=positive_seconds, default=timeout,
                     help=f"give up after this many seconds (default {timeout:g})")
+    sp.add_argument("--signing-key-file", default=None, metavar="PATH",
+                    help="sign with this MAVLink 2 key (the autopilot's --signing-key-file: 32 raw bytes or one "
+                         "passphrase line, mode 600)")
+    if commands:
+        sp.add_argument("--take-over", action="store_true",
+                        help="take control from another ground station first (CHANGE_OPERATOR_CONTROL)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -336,7 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--csv", default=None, help="also write a flat telemetry CSV (one row per position sample)")
     rp.add_argument("--duration", type=positive_seconds, default=None, help="seconds to record (default: until "
                                                                               "interrupted)")
-    _live(rp, 10.0)
+    _live(rp, 10.0, commands=False)
     rp.set_defaults(func=_cmd_record)
 
     wp = sub.add_parser("watch", help="live terminal view",
@@ -347,7 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
     wp.add_argument("--rate", type=_positive("rate"), default=4.0, metavar="HZ", help="redraws per second (4)")
     wp.add_argument("--frames", type=_frames, default=None, help="exit after this many frames")
     wp.add_argument("--airframe", default=None, help="airframe TOML for %% of hover power (default: the paper's)")
-    _live(wp, 10.0)
+    _live(wp, 10.0, commands=False)
     wp.set_defaults(func=_cmd_watch)
 
     pl_ = sub.add_parser("plot", help="PNG figures like the paper's from a recorded flight",

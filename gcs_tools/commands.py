@@ -14,6 +14,7 @@ Flight commands (each bounded by its timeout, each raising ``ToolError`` with on
   then wait until EXTENDED_SYS_STATE says IN_AIR and LOCAL_POSITION_NED holds the altitude (within
   ``tolerance_m``, |climb| under ``max_climb_m_s``) for ``hold_s`` of sim time.
 - ``land``: MAV_CMD_NAV_LAND; wait for ON_GROUND; wait for the auto-disarm (LND_DISARM_S), else disarm.
+- ``take_control``: CHANGE_OPERATOR_CONTROL: take control from another ground station (docs/gcs.md).
 - ``inject_failure``: MAV_CMD_INJECT_FAILURE (FAILURE_UNIT_SYSTEM_MOTOR; WRONG with param4 = remaining
   fraction, OFF for 0, OK to restore); optionally wait for the detector's STATUSTEXT.
 """
@@ -34,6 +35,7 @@ __all__ = [
     "Session",
     "command_name",
     "send_command",
+    "take_control",
     "hover",
     "land",
     "inject_failure",
@@ -94,9 +96,11 @@ class Session:
             self.state.note_text(t.severity, t.text)
 
     @classmethod
-    def connect(cls, port: int, timeout_s: float, host: str = "127.0.0.1", heartbeat_hz: float = 1.0) -> Session:
-        """Listen on host:port and wait (bounded) for the vehicle's heartbeat."""
-        link = MavLink(port, host, heartbeat_hz=heartbeat_hz)
+    def connect(cls, port: int, timeout_s: float, host: str = "127.0.0.1", heartbeat_hz: float = 1.0,
+                signing_key: bytes | None = None) -> Session:
+        """Listen on host:port and wait (bounded) for the vehicle's heartbeat; with ``signing_key`` everything
+        sent is signed (MAVLink 2) and only signed messages are taken."""
+        link = MavLink(port, host, heartbeat_hz=heartbeat_hz, signing_key=signing_key)
         session = cls(link)  # attached first, so the state sees the heartbeat too
         try:
             link.wait_heartbeat(timeout_s)
@@ -180,6 +184,24 @@ def send_command(session: Session, cmd: int, params: tuple[float, ...] = (), *, 
                                                       for t in link.texts_since(mark)))
     texts = tuple(t.text for t in link.texts_since(mark) if t.severity <= MAV.MAV_SEVERITY_WARNING)
     return CommandResult(cmd, result, progress, attempts, texts, link.clock() - t0)
+
+
+def take_control(session: Session, timeout_s: float, *, release: bool = False) -> None:
+    """Take control of the vehicle from whichever ground station has it (CHANGE_OPERATOR_CONTROL with
+    control_request 0; 1 with ``release``) and wait for CHANGE_OPERATOR_CONTROL_ACK; ToolError unless ack 0."""
+    link = session.link
+    tsys, _ = session.target
+    request = 1 if release else 0
+    what = "release control" if release else "take control"
+    for _attempt in range(3):
+        link.send(MAV.MAVLink_change_operator_control_message(tsys, request, 0, b""))
+        m = link.wait_for(lambda m: m.get_type() == "CHANGE_OPERATOR_CONTROL_ACK"
+                          and m.control_request == request, min(1.0, timeout_s))
+        if m is not None:
+            if m.ack != 0:
+                raise ToolError(f"{what}: refused by the vehicle (ack {m.ack})")
+            return
+    raise ToolError(f"{what}: no answer from the vehicle (signed with the right key?)")
 
 
 def _require(res: CommandResult, what: str) -> None:

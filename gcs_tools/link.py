@@ -11,7 +11,9 @@ What it does, as pymavlink's ``mavfile`` and MAVProxy do, but with bounded, non-
   (type -> handlers, ``"*"`` for all), hands every raw packet with its receive time to raw handlers
   (the recorder), counts sequence gaps per sender (``SequenceCounter``), reassembles chunked STATUSTEXT
   (``StatusTextAssembler``) and keeps them numbered so a command can ask "what was said since I sent it";
-- sends a GCS HEARTBEAT at 1 Hz while it is polled (as QGroundControl does), once the vehicle is known.
+- sends a GCS HEARTBEAT at 1 Hz while it is polled (as QGroundControl does), once the vehicle is known;
+- with ``signing_key`` signs everything it sends (MAVLink 2 signing, pymavlink's, see ``gcs_tools.signing``) and
+  drops what the vehicle sends unsigned or wrongly signed (counted in ``stats.bad_data``).
 
 Time: ``clock`` (monotonic seconds, for waits and the heartbeat) and ``wall_clock`` (epoch seconds,
 for tlog timestamps) are injectable, so tests can drive them.
@@ -32,6 +34,8 @@ from dataclasses import dataclass, field
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+
+from gcs_tools import signing  # noqa: E402
 
 __all__ = [
     "GCS_SYSTEM_ID",
@@ -196,7 +200,8 @@ class MavLink:
 
     def __init__(self, port: int, host: str = "127.0.0.1", *, system_id: int = GCS_SYSTEM_ID,
                  component_id: int = GCS_COMPONENT_ID, heartbeat_hz: float = 1.0,
-                 clock: Callable[[], float] = time.monotonic, wall_clock: Callable[[], float] = time.time) -> None:
+                 clock: Callable[[], float] = time.monotonic, wall_clock: Callable[[], float] = time.time,
+                 signing_key: bytes | None = None) -> None:
         try:
             ip = ipaddress.ip_address(host)
         except ValueError:
@@ -219,6 +224,8 @@ class MavLink:
             raise LinkError(f"cannot listen on udp {host}:{port}: {why}") from None
         self.mav = mavlink.MAVLink(self, srcSystem=system_id, srcComponent=component_id)
         self.mav.robust_parsing = True
+        if signing_key is not None:
+            signing.enable(self.mav, signing_key, wall_clock())
         self.remote: tuple[str, int] | None = None
         self.target_system: int | None = None
         self.target_component: int = 1
@@ -282,6 +289,7 @@ class MavLink:
         now = self.clock()
         if now >= self._next_hb:
             self._next_hb = now + self._hb_period
+            signing.refresh(self.mav, self.wall_clock())
             self.send(mavlink.MAVLink_heartbeat_message(
                 mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3))
 

@@ -72,14 +72,15 @@ def _stop_on_signals(flag: list[str]):
 
 def record(port: int, out: str | Path, *, csv_path: str | Path | None = None, duration_s: float | None = None,
            timeout_s: float = 10.0, host: str = "127.0.0.1", stop: Callable[[], bool] | None = None,
-           heartbeat_hz: float = 1.0) -> RecordReport:
-    """Record from udp host:port (see the module docstring); returns what was recorded."""
+           heartbeat_hz: float = 1.0, signing_key: bytes | None = None) -> RecordReport:
+    """Record from udp host:port (see the module docstring); returns what was recorded. With ``signing_key``
+    the heartbeats it sends are signed and only signed packets are recorded."""
     out = Path(out)
     rep = RecordReport(out)
     state = TelemetryState()
     signals: list[str] = []
     with contextlib.ExitStack() as es:
-        link = es.enter_context(MavLink(port, host, heartbeat_hz=heartbeat_hz))
+        link = es.enter_context(MavLink(port, host, heartbeat_hz=heartbeat_hz, signing_key=signing_key))
         try:
             writer = es.enter_context(TlogWriter(out))
         except OSError as exc:

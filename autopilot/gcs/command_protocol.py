@@ -2,10 +2,13 @@
 
 Inputs: the command messages (through the endpoint's dispatch table); the ``VehicleAPI`` that carries
 out the vehicle commands; ``complete`` calls for commands the vehicle answered with ``PendingCommand``.
-Outputs: exactly one final COMMAND_ACK per command (IN_PROGRESS first for a pending one, and for a
-retransmission while it is pending), the messages a handler returns (sent after the ACK), and a
-STATUSTEXT warning with the reason of every refusal that has one.
-State: the pending commands (token -> link, command, sender, start time).
+Outputs: exactly one final COMMAND_ACK per command, to the ground station that sent it (IN_PROGRESS
+first for a pending one, and for a retransmission while it is pending), the messages a handler returns
+(sent after the ACK, to the sender), and a STATUSTEXT warning with the reason of every refusal that has
+one (to the sender, rate-limited by the endpoint's ``refusal``).
+Control: a flight-changing command (``FLIGHT_COMMANDS``) goes through ``gate(sender)`` first; refused (another
+ground station has control) it is answered MAV_RESULT_DENIED and never reaches the vehicle.
+State: the pending commands (token -> sender, command, source ids, start time).
 Counters: commands_received, commands_ignored_other_target, commands_unsupported, duplicate_commands,
 pending_timeouts, late_completions (and handler_errors through ``on_error``).
 
@@ -23,7 +26,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from autopilot.gcs.config import GcsConfig, GcsStats
-from autopilot.gcs.links import UdpLink
+from autopilot.gcs.links import Sender, UdpLink
 from autopilot.params import ParamStore
 from autopilot.vehicle_api import (
     N_MOTORS,
@@ -38,6 +41,15 @@ PX4_FORCE_MAGIC = 21196
 """MAV_CMD_COMPONENT_ARM_DISARM param2 value that forces arming/disarming (PX4 and MAVLink)."""
 
 _CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+
+FLIGHT_COMMANDS = frozenset({
+    mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+    mavlink.MAV_CMD_NAV_TAKEOFF,
+    mavlink.MAV_CMD_NAV_LAND,
+    mavlink.MAV_CMD_DO_SET_MODE,  # SET_MODE arrives as this one
+    mavlink.MAV_CMD_INJECT_FAILURE,
+})
+"""Commands that change the flight: only the controlling ground station's are carried out."""
 
 
 def as_int(x: float, tol: float = 1e-3) -> int | None:
@@ -62,7 +74,7 @@ class Command:
 class Pending:
     """A command the vehicle answered with ``PendingCommand``: where its final ACK goes, and since when."""
 
-    link: str
+    sender: Sender
     command: int
     src_sys: int
     src_comp: int
@@ -71,7 +83,7 @@ class Pending:
 
 CommandReply = tuple[object, list]
 """(CommandOutcome or PendingCommand, messages to send after the ACK)."""
-CommandHandler = Callable[[UdpLink, Command], CommandReply]
+CommandHandler = Callable[[Sender, Command], CommandReply]
 
 
 def final(result: int, text: str = "") -> CommandReply:
@@ -98,10 +110,10 @@ def autopilot_version_message(config: GcsConfig) -> mavlink.MAVLink_autopilot_ve
 class CommandProtocol:
     """The command handlers of the endpoint, the ACKs and the pending commands.
 
-    Wiring (all from the endpoint): ``links`` by name (a pending command's final ACK goes back on the
-    link it came from), ``statustext(severity, text, link=None)``, ``on_error(where, exc)`` (counts a
-    handler error), ``clock()`` the sim time in us of the current poll, ``telemetry()`` the last good
-    snapshot or None.
+    Wiring (all from the endpoint): ``links`` by name, ``statustext(severity, text, link=None)`` (to every
+    ground station), ``on_error(where, exc)`` (counts a handler error), ``clock()`` the sim time in us of
+    the current poll, ``telemetry()`` the last good snapshot or None, ``refusal(sender, text)`` (a
+    rate-limited text to one ground station), ``gate(sender) -> bool`` (may a flight-changing command go on).
     """
 
     def __init__(
@@ -115,6 +127,8 @@ class CommandProtocol:
         on_error: Callable[[str, BaseException], None],
         clock: Callable[[], int],
         telemetry: Callable[[], VehicleTelemetry | None],
+        refusal: Callable[..., None] | None = None,
+        gate: Callable[[Sender], bool] | None = None,
     ) -> None:
         self._vehicle = vehicle
         self._params = params
@@ -125,6 +139,9 @@ class CommandProtocol:
         self._on_error = on_error
         self._clock = clock
         self._telemetry = telemetry
+        self._refusal = refusal or (lambda sender, text, severity=mavlink.MAV_SEVERITY_WARNING:
+                                    statustext(severity, text, link=sender.name))
+        self._gate = gate or (lambda sender: True)
         self._pending: dict[Hashable, Pending] = {}
         self._handlers: dict[int, CommandHandler] = {
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
@@ -141,15 +158,15 @@ class CommandProtocol:
         self._handlers[command] = handler
 
     # ------------------------------------------------------------------ messages -> commands
-    def on_command_long(self, lk: UdpLink, m) -> None:
+    def on_command_long(self, lk: Sender, m) -> None:
         p = (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7)
         self._dispatch(lk, m, Command(m.command, p, None, m.get_srcSystem(), m.get_srcComponent()))
 
-    def on_command_int(self, lk: UdpLink, m) -> None:
+    def on_command_int(self, lk: Sender, m) -> None:
         p = (m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z)
         self._dispatch(lk, m, Command(m.command, p, m.frame, m.get_srcSystem(), m.get_srcComponent()))
 
-    def on_set_mode(self, lk: UdpLink, m) -> None:
+    def on_set_mode(self, lk: Sender, m) -> None:
         """SET_MODE (deprecated, still sent by some tools): handled as MAV_CMD_DO_SET_MODE with
         param1 = base_mode, custom_mode unpacked as PX4 does; acknowledged as MAV_CMD_DO_SET_MODE."""
         if not self._cfg.is_target(m.target_system, None):
@@ -160,18 +177,22 @@ class CommandProtocol:
         p = (float(m.base_mode), float(main), float(sub), 0.0, 0.0, 0.0, 0.0)
         self.run(lk, Command(mavlink.MAV_CMD_DO_SET_MODE, p, None, m.get_srcSystem(), m.get_srcComponent()))
 
-    def _dispatch(self, lk: UdpLink, m, cmd: Command) -> None:
+    def _dispatch(self, lk: Sender, m, cmd: Command) -> None:
         if not self._cfg.is_target(m.target_system, m.target_component):
             # MAVLink: a command for another system/component is not ours to acknowledge.
             self._stats.commands_ignored_other_target += 1
             return
         self.run(lk, cmd)
 
-    def run(self, lk: UdpLink, cmd: Command) -> None:
+    def run(self, lk: Sender, cmd: Command) -> None:
         """Run ``cmd`` from ``lk`` and acknowledge it (a handler's exception is a FAILED ack)."""
         self._stats.commands_received += 1
+        if cmd.command in FLIGHT_COMMANDS and not self._gate(lk):
+            self._ack(lk, cmd.command, mavlink.MAV_RESULT_DENIED, cmd.src_sys, cmd.src_comp)
+            return
         for p in self._pending.values():
-            if (p.link, p.src_sys, p.src_comp, p.command) == (lk.name, cmd.src_sys, cmd.src_comp, cmd.command):
+            if (p.sender.peer, p.src_sys, p.src_comp, p.command) == (lk.peer, cmd.src_sys, cmd.src_comp,
+                                                                     cmd.command):
                 # A retransmission of a command still being executed: tell the sender to keep waiting.
                 self._stats.duplicate_commands += 1
                 self._ack(lk, cmd.command, mavlink.MAV_RESULT_IN_PROGRESS, cmd.src_sys, cmd.src_comp, progress=255)
@@ -198,17 +219,17 @@ class CommandProtocol:
                 self._on_error(f"command {cmd.command}", ValueError(f"token {reply.token!r} already pending"))
                 reply = CommandOutcome(mavlink.MAV_RESULT_FAILED, "internal error: duplicate pending token")
             else:
-                self._pending[reply.token] = Pending(lk.name, cmd.command, cmd.src_sys, cmd.src_comp, self._clock())
+                self._pending[reply.token] = Pending(lk, cmd.command, cmd.src_sys, cmd.src_comp, self._clock())
                 self._ack(lk, cmd.command, mavlink.MAV_RESULT_IN_PROGRESS, cmd.src_sys, cmd.src_comp, progress=255)
         if isinstance(reply, CommandOutcome):
             self._ack(lk, cmd.command, reply.result, cmd.src_sys, cmd.src_comp)
             if reply.result != mavlink.MAV_RESULT_ACCEPTED and reply.text:
-                self._statustext(mavlink.MAV_SEVERITY_WARNING, reply.text, link=lk.name)
+                self._refusal(lk, reply.text)
         for msg in after:
             lk.send(msg)
 
     @staticmethod
-    def _ack(lk: UdpLink, command: int, result: int, src_sys: int, src_comp: int, progress: int = 0) -> None:
+    def _ack(lk: Sender | UdpLink, command: int, result: int, src_sys: int, src_comp: int, progress: int = 0) -> None:
         lk.send(mavlink.MAVLink_command_ack_message(command, result, progress, 0, src_sys, src_comp))
 
     # ------------------------------------------------------------------ pending commands
@@ -222,10 +243,9 @@ class CommandProtocol:
         if pending is None:
             self._stats.late_completions += 1
             return False
-        lk = self._links[pending.link]
-        self._ack(lk, pending.command, outcome.result, pending.src_sys, pending.src_comp)
+        self._ack(pending.sender, pending.command, outcome.result, pending.src_sys, pending.src_comp)
         if outcome.result != mavlink.MAV_RESULT_ACCEPTED and outcome.text:
-            self._statustext(mavlink.MAV_SEVERITY_WARNING, outcome.text)
+            self._refusal(pending.sender, outcome.text)
         return True
 
     def expire(self, now_us: int) -> None:
@@ -234,8 +254,8 @@ class CommandProtocol:
         for token in [t for t, p in self._pending.items() if now_us - p.started_us > limit_us]:
             p = self._pending.pop(token)
             self._stats.pending_timeouts += 1
-            self._ack(self._links[p.link], p.command, mavlink.MAV_RESULT_FAILED, p.src_sys, p.src_comp)
-            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"command {p.command} timed out", link=p.link)
+            self._ack(p.sender, p.command, mavlink.MAV_RESULT_FAILED, p.src_sys, p.src_comp)
+            self._refusal(p.sender, f"command {p.command} timed out")
 
     def restart_timeouts(self, now_us: int) -> None:
         """After a jump of sim time backwards: every pending command's timeout starts again at ``now_us``."""
@@ -243,7 +263,7 @@ class CommandProtocol:
             p.started_us = now_us
 
     # ------------------------------------------------------------------ vehicle commands
-    def _cmd_arm(self, lk: UdpLink, cmd: Command) -> CommandReply:
+    def _cmd_arm(self, lk: Sender, cmd: Command) -> CommandReply:
         arm = as_int(cmd.p[0])
         if arm not in (0, 1):
             return final(mavlink.MAV_RESULT_DENIED, f"arm/disarm: param1 must be 0 or 1, got {cmd.p[0]}")
@@ -256,7 +276,7 @@ class CommandProtocol:
             return tel.home_alt_m
         return float(self._params.get("HOME_ALT_M"))
 
-    def _cmd_takeoff(self, lk: UdpLink, cmd: Command) -> CommandReply:
+    def _cmd_takeoff(self, lk: Sender, cmd: Command) -> CommandReply:
         """Altitude (param7): NaN -> MIS_TAKEOFF_ALT. COMMAND_INT uses its frame (GLOBAL* = AMSL,
         GLOBAL_RELATIVE_ALT* = above home, LOCAL_NED = -z). COMMAND_LONG has no frame: values at or
         above the home altitude are AMSL (PX4, QGroundControl), smaller ones above home (MAVProxy)."""
@@ -278,10 +298,10 @@ class CommandProtocol:
             return final(mavlink.MAV_RESULT_DENIED, f"takeoff: altitude must be > 0 m above home (got {alt:g} m)")
         return self._vehicle.takeoff(alt), []
 
-    def _cmd_land(self, lk: UdpLink, cmd: Command) -> CommandReply:
+    def _cmd_land(self, lk: Sender, cmd: Command) -> CommandReply:
         return self._vehicle.land(), []
 
-    def _cmd_set_mode(self, lk: UdpLink, cmd: Command) -> CommandReply:
+    def _cmd_set_mode(self, lk: Sender, cmd: Command) -> CommandReply:
         base = as_int(cmd.p[0])
         if base is None or not base & _CUSTOM:
             return final(mavlink.MAV_RESULT_DENIED, "set mode: only PX4 custom modes are supported")
@@ -293,7 +313,7 @@ class CommandProtocol:
             return final(mavlink.MAV_RESULT_DENIED, f"set mode: PX4 mode {main}.{sub or 0} is not supported")
         return self._vehicle.set_mode(mode), []
 
-    def _cmd_inject_failure(self, lk: UdpLink, cmd: Command) -> CommandReply:
+    def _cmd_inject_failure(self, lk: Sender, cmd: Command) -> CommandReply:
         """param1 unit (FAILURE_UNIT_SYSTEM_MOTOR only), param2 type (OK restores, OFF = 0 %, WRONG =
         partial with param4 = remaining fraction, NaN -> SYS_FAIL_PWR), param3 motor 1..6 (0 = all).
         DENIED while SYS_FAILURE_EN is 0, as PX4."""
@@ -322,10 +342,10 @@ class CommandProtocol:
                 return final(mavlink.MAV_RESULT_DENIED, f"inject failure: power fraction {power:g} not in [0, 1]")
         return self._vehicle.inject_failure(motor, ftype, power), []
 
-    def _cmd_request_capabilities(self, lk: UdpLink, cmd: Command) -> CommandReply:
+    def _cmd_request_capabilities(self, lk: Sender, cmd: Command) -> CommandReply:
         return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), [autopilot_version_message(self._cfg)]
 
-    def _cmd_request_protocol_version(self, lk: UdpLink, cmd: Command) -> CommandReply:
+    def _cmd_request_protocol_version(self, lk: Sender, cmd: Command) -> CommandReply:
         """MAV_CMD_REQUEST_PROTOCOL_VERSION: UNSUPPORTED, without text. The PROTOCOL_VERSION message (300) is
         deprecated and gone from the MAVLink definitions pymavlink 2.4.50 carries, and PX4 no longer answers
         it; QGroundControl then takes MAVLink 2 from AUTOPILOT_VERSION's capability bits (docs/clients.md)."""

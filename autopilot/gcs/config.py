@@ -2,12 +2,29 @@
 
 from __future__ import annotations
 
+import ipaddress
 import math
 from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from autopilot.gcs.links import API_LINK, GCS_LINK, LinkConfig, check_host
+from autopilot.gcs.signing import SigningKey
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (an IPv4 address) is a loopback address."""
+    return ipaddress.ip_address(host).is_loopback
+
+
+def remote_bind_error(links: tuple[LinkConfig, ...], signing_on: bool, insecure_opt_out: bool) -> str | None:
+    """Why these links may not be bound as configured, or None. A link bound to a non-loopback address (a
+    ground station on another machine) needs MAVLink 2 signing, or the explicit opt-out."""
+    remote = [lk.name for lk in links if not is_loopback(lk.bind_host)]
+    if remote and not signing_on and not insecure_opt_out:
+        return (f"link {', '.join(remote)} bound to a non-loopback address needs signing "
+                "(--signing-key-file) or --insecure-unsigned-remote")
+    return None
 
 
 @dataclass(frozen=True)
@@ -26,6 +43,17 @@ class GcsConfig:
         auto_statustext: send STATUSTEXT when the telemetry shows a change of armed state, flight
             mode, landed state or detected failure.
         flight_sw_version: (major, minor, patch) reported in AUTOPILOT_VERSION (type DEV).
+        signing_key: MAVLink 2 signing on with this key (None: off). Everything sent is signed; everything
+            received must be signed with it, except ``signing.ALLOWED_UNSIGNED`` (HEARTBEAT, RADIO_STATUS).
+        max_peers: ground stations per link that get the telemetry besides the default remote (heard from
+            within ``peer_timeout_s``); a new one replaces the least recently heard, never the controller.
+        peer_timeout_s: monotonic seconds of silence after which a ground station stops getting telemetry.
+        control_timeout_s: monotonic seconds of silence after which the controlling ground station loses
+            control (any valid message keeps it; a GCS heartbeats at 1 Hz).
+        peer_datagrams_per_poll: datagrams one address may have handled per poll per link (the rest are
+            dropped and counted: a flood from one address cannot starve another).
+        refusal_texts_per_s, refusal_text_burst: the STATUSTEXT sent to one ground station about its own
+            refused requests is rate-limited to this (token bucket, monotonic seconds).
     """
 
     system_id: int = 1
@@ -37,6 +65,13 @@ class GcsConfig:
     pending_timeout_s: float = 1.0
     auto_statustext: bool = True
     flight_sw_version: tuple[int, int, int] = (0, 1, 0)
+    signing_key: SigningKey | None = None
+    max_peers: int = 8
+    peer_timeout_s: float = 5.0
+    control_timeout_s: float = 3.0
+    peer_datagrams_per_poll: int = 32
+    refusal_texts_per_s: float = 1.0
+    refusal_text_burst: int = 5
 
     def __post_init__(self) -> None:
         if not isinstance(self.system_id, int) or not 1 <= self.system_id <= 255:
@@ -57,6 +92,21 @@ class GcsConfig:
             raise ValueError("pending_timeout_s must be > 0")
         if len(self.flight_sw_version) != 3 or not all(0 <= v <= 255 for v in self.flight_sw_version):
             raise ValueError("flight_sw_version must be (major, minor, patch), each 0..255")
+        if self.signing_key is not None and not isinstance(self.signing_key, SigningKey):
+            raise ValueError("signing_key must be a SigningKey (autopilot.gcs.signing.load_key_file)")
+        if not isinstance(self.max_peers, int) or not 1 <= self.max_peers <= 64:
+            raise ValueError(f"max_peers must be in 1..64, got {self.max_peers!r}")
+        for name in ("peer_timeout_s", "control_timeout_s", "refusal_texts_per_s"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{name} must be > 0, got {v!r}")
+        if self.peer_datagrams_per_poll < 1 or self.refusal_text_burst < 1:
+            raise ValueError("peer_datagrams_per_poll and refusal_text_burst must be >= 1")
+
+    @property
+    def remote_bound(self) -> bool:
+        """Whether a link is bound to a non-loopback address (a ground station on another machine)."""
+        return any(not is_loopback(lk.bind_host) for lk in self.links)
 
     def is_target(self, target_system: int, target_component: int | None) -> bool:
         """Whether a message addressed to (``target_system``, ``target_component``) is for us: 0 is a
@@ -71,8 +121,9 @@ class GcsStats:
     """Counters (a copy is returned by ``GcsEndpoint.stats``).
 
     rx_bad_data counts pymavlink BAD_DATA results (bad prefix, bad CRC, bad length); rx_bad_crc the
-    CRC failures among them. seq_gaps maps a remote system id to the number of MAVLink packets it
-    sent that we never saw (from its sequence numbers); seq_duplicates counts repeated numbers.
+    CRC failures among them (signature failures are rx_bad_signature, not rx_bad_data). seq_gaps maps a
+    remote system id to the number of MAVLink packets it sent that we never saw (from its sequence
+    numbers); seq_duplicates counts repeated numbers.
     """
 
     rx_datagrams: int = 0
@@ -104,3 +155,11 @@ class GcsStats:
     time_resets: int = 0
     seq_gaps: dict[int, int] = field(default_factory=dict)
     seq_duplicates: int = 0
+    rx_bad_signature: int = 0  # unsigned (not allowed), wrongly signed or replayed: dropped by the parser
+    rx_unsigned_allowed: int = 0  # unsigned messages of signing.ALLOWED_UNSIGNED accepted while signing is on
+    rx_dropped_budget: int = 0  # datagrams over an address's per-poll budget
+    control_refused: int = 0  # flight-changing messages refused: another ground station has control
+    control_changes: int = 0  # times a ground station took control
+    texts_suppressed: int = 0  # refusal STATUSTEXTs not sent (rate limit)
+    peers_evicted: int = 0
+    setup_signing: int = 0  # SETUP_SIGNING messages handled

@@ -28,6 +28,7 @@ from collections.abc import Callable, Hashable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from autopilot.gcs import signing
 from autopilot.gcs.command_protocol import (
     Command,
     CommandProtocol,
@@ -37,9 +38,11 @@ from autopilot.gcs.command_protocol import (
     final,
 )
 from autopilot.gcs.config import GcsConfig, GcsStats
-from autopilot.gcs.links import UdpLink
+from autopilot.gcs.links import Sender, UdpLink
 from autopilot.gcs.mission_ftp import MissionFtp
 from autopilot.gcs.param_protocol import ParamProtocol, param_value_message
+from autopilot.gcs.peers import ControlArbiter, Destination, PeerId, RateLimiter, peer_label
+from autopilot.gcs.signing import SetupAction, SigningKey, setup_signing_action, signing_timestamp
 from autopilot.gcs.statustext import StateChangeReporter, StatustextEncoder
 from autopilot.gcs.streams import STREAM_RATE_PARAMS, STREAMS, StreamDef, StreamInputs, heartbeat
 from autopilot.params import ParamStore
@@ -54,6 +57,9 @@ _STATUS_POLL_US = 20_000  # telemetry is read at least every 20 ms sim time to r
 #: has no definitions for them): PROTOCOL_VERSION 300, COMPONENT_INFORMATION 395, COMPONENT_METADATA 397.
 _NOT_SERVED = frozenset((300, 395, 397))
 _REQUIRED_PARAMS = STREAM_RATE_PARAMS + ("SYS_FAILURE_EN", "SYS_FAIL_PWR", "MIS_TAKEOFF_ALT", "HOME_ALT_M")
+_EXPIRE_EVERY_S = 0.25  # peers and the controller are looked at this often (monotonic s)
+_SIGNING_CLOCK_EVERY_S = 1.0  # signing timestamps are brought up to the wall clock this often
+_REFUSED_LOG_EVERY_S = 10.0  # the log line about refused (unsigned / badly signed) packets, at most this often
 
 
 def _ignore(lk: UdpLink, m) -> None:
@@ -70,8 +76,13 @@ class GcsEndpoint:
     ``ep.close()`` (or ``with GcsEndpoint(...) as ep``).
     """
 
-    def __init__(self, vehicle: VehicleAPI, params: ParamStore, config: GcsConfig | None = None) -> None:
+    def __init__(self, vehicle: VehicleAPI, params: ParamStore, config: GcsConfig | None = None, *,
+                 clock: Callable[[], float] = time.monotonic, wall_clock: Callable[[], float] = time.time) -> None:
+        """``clock``: monotonic seconds, for how long a ground station has been silent (peers, control) and the
+        rate limits; ``wall_clock``: Unix seconds, for signing timestamps and SYSTEM_TIME. Both injectable."""
         self._cfg = config or GcsConfig()
+        self._clock = clock
+        self._wall = wall_clock
         missing = [n for n in _REQUIRED_PARAMS if n not in params]
         if missing:
             raise KeyError(f"GcsEndpoint needs parameters {missing} (use autopilot.tunables.default_store())")
@@ -80,11 +91,27 @@ class GcsEndpoint:
         self._stats = GcsStats()
         self._links: dict[str, UdpLink] = {}
         try:
-            for lc in self._cfg.links:
-                self._links[lc.name] = UdpLink(lc, self._cfg.system_id, self._cfg.component_id, self._stats)
+            for i, lc in enumerate(self._cfg.links):
+                self._links[lc.name] = UdpLink(lc, self._cfg.system_id, self._cfg.component_id, self._stats,
+                                               link_id=i, max_peers=self._cfg.max_peers,
+                                               peer_timeout_s=self._cfg.peer_timeout_s)
         except OSError:
             self.close()
             raise
+        self._signing_key: SigningKey | None = None
+        if self._cfg.signing_key is not None:
+            self._set_signing(self._cfg.signing_key)
+        elif self._cfg.remote_bound:
+            where = ", ".join(f"{lc.bind_host}:{lc.bind_port}" for lc in self._cfg.links)
+            _log.warning("GCS links bound to a non-loopback address WITHOUT MAVLink signing: anyone who can reach "
+                         "%s can fly this vehicle", where)
+        self._mono = self._clock()
+        self._next_expire_s = -math.inf
+        self._next_sign_clock_s = -math.inf
+        self._next_refused_log_s = -math.inf
+        self._refused_logged = 0
+        self._arbiter = ControlArbiter(self._cfg.control_timeout_s)
+        self._limiter = RateLimiter(self._cfg.refusal_texts_per_s, self._cfg.refusal_text_burst)
         self._now_us = 0
         self._started = False
         self._telemetry: VehicleTelemetry | None = None  # the last good snapshot
@@ -96,15 +123,17 @@ class GcsEndpoint:
         self._reporter = StateChangeReporter()
         self._esc_count = 0
         self._streams: dict[int, StreamDef] = {s.msg_id: s for s in STREAMS}
-        self._param_protocol = ParamProtocol(params, self._cfg, self._stats, self.statustext, self.send)
+        self._param_protocol = ParamProtocol(params, self._cfg, self._stats, self.refusal, self.send,
+                                             gate=self.request_control)
         self._commands = CommandProtocol(
             vehicle, params, self._cfg, self._stats, self._links, self.statustext, self._handler_error,
             clock=lambda: self._now_us, telemetry=lambda: self._telemetry,
+            refusal=self.refusal, gate=self.request_control,
         )
         self._commands.register(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, self._cmd_set_message_interval)
         self._commands.register(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, self._cmd_get_message_interval)
         self._commands.register(mavlink.MAV_CMD_REQUEST_MESSAGE, self._cmd_request_message)
-        mission_ftp = MissionFtp(self._cfg, self._stats, self.statustext)
+        mission_ftp = MissionFtp(self._cfg, self._stats, self.refusal)
         self._handlers: dict[str, Callable[[UdpLink, object], None]] = {
             "HEARTBEAT": _ignore,
             "PARAM_REQUEST_LIST": self._param_protocol.on_request_list,
@@ -121,6 +150,8 @@ class GcsEndpoint:
             "MISSION_REQUEST": mission_ftp.on_mission_request,
             "MISSION_ACK": _ignore,
             "FILE_TRANSFER_PROTOCOL": mission_ftp.on_ftp,
+            "CHANGE_OPERATOR_CONTROL": self._on_change_operator_control,
+            "SETUP_SIGNING": self._on_setup_signing,
         }
         params.subscribe(self._on_param_changed)
 
@@ -147,14 +178,32 @@ class GcsEndpoint:
         return self._links[link].sock.getsockname()
 
     def remote_address(self, link: str) -> tuple[str, int]:
-        """Where ``link`` currently sends: the default remote, or the last client heard from."""
+        """Where replies to 'the' ground station of ``link`` go: the last one heard from (still live), else
+        the default remote. Telemetry goes to ``destinations(link)``."""
         return self._links[link].remote
 
-    def message_interval_us(self, link: str, msg_id: int) -> int:
-        """Effective interval of stream ``msg_id`` on ``link``: > 0 us, -1 disabled, 0 not a stream."""
+    def destinations(self, link: str) -> tuple[tuple[str, int], ...]:
+        """Every address ``link`` sends its telemetry to: the default remote first, then the live peers."""
+        return tuple(d.addr for d in self._links[link].peers.destinations())
+
+    def controller(self) -> PeerId | None:
+        """The controlling ground station (link name, host, port) now, or None."""
+        return self._arbiter.active(self._clock())
+
+    @property
+    def signing_on(self) -> bool:
+        return self._signing_key is not None
+
+    def message_interval_us(self, link: str, msg_id: int, addr: tuple[str, int] | None = None) -> int:
+        """Effective interval of stream ``msg_id`` to ``addr`` on ``link`` (default: the ground station heard
+        from last, else the default remote): > 0 us, -1 disabled, 0 not a stream."""
         if msg_id not in self._streams:
             return 0
-        iv = self._interval_us(self._links[link], msg_id)
+        lk = self._links[link]
+        dest = lk.peers.current() if addr is None else lk.peers.get(addr)
+        if dest is None:
+            return 0
+        iv = self._interval_us(dest, msg_id)
         return -1 if iv is None else iv
 
     def pending_tokens(self) -> tuple[Hashable, ...]:
@@ -177,12 +226,38 @@ class GcsEndpoint:
             lk.send(msg)
 
     def statustext(self, severity: int, text: str, link: str | None = None) -> None:
-        """Send STATUSTEXT on every link (or ``link``); texts over 50 bytes go in chunks with a
-        shared non-zero id and chunk_seq 0, 1, ... as MAVLink 2 specifies."""
+        """Send STATUSTEXT to every ground station of every link (or of ``link``); texts over 50 bytes go in
+        chunks with a shared non-zero id and chunk_seq 0, 1, ... as MAVLink 2 specifies."""
         for msg in self._statustext_encoder.messages(severity, text):
             for lk in self._targets(link):
                 lk.send(msg)
         self._stats.statustexts_sent += 1
+
+    def refusal(self, sender: Sender, text: str, severity: int = mavlink.MAV_SEVERITY_WARNING) -> None:
+        """A STATUSTEXT about a request of ``sender``'s, to that ground station only, at most
+        ``refusal_text_burst`` at once and ``refusal_texts_per_s`` after that per ground station (the rest
+        are counted in texts_suppressed). ``text`` is ours: callers never pass a client's string unchecked."""
+        if not text:
+            return
+        if not self._limiter.allow(sender.peer, self._clock()):
+            self._stats.texts_suppressed += 1
+            return
+        for msg in self._statustext_encoder.messages(severity, text):
+            sender.send(msg)
+        self._stats.statustexts_sent += 1
+
+    def request_control(self, sender: Sender) -> bool:
+        """A flight-changing message from ``sender``: may it go on? Takes control if nobody has it (every
+        ground station is told); else refused (counted, a rate-limited text to the sender)."""
+        allowed, text = self._arbiter.request(sender.peer, self._clock())
+        if allowed:
+            if text:
+                self._stats.control_changes += 1
+                self.statustext(mavlink.MAV_SEVERITY_INFO, text)
+            return True
+        self._stats.control_refused += 1
+        self.refusal(sender, text)
+        return False
 
     def complete(self, token: Hashable, result: int, text: str = "") -> bool:
         """Send the final COMMAND_ACK of a command the vehicle answered with ``PendingCommand``.
@@ -199,23 +274,52 @@ class GcsEndpoint:
         if self._started and now_us < self._now_us:
             self._stats.time_resets += 1
             for lk in self._links.values():
-                lk.next_due_us.clear()
+                for dest in lk.peers.destinations():
+                    dest.next_due_us.clear()
             self._commands.restart_timeouts(now_us)
             self._last_telemetry_us = None
             self._earliest_due_us = None
         self._now_us = now_us
         self._started = True
+        self._mono = mono = self._clock()
+        if mono >= self._next_sign_clock_s and self._signing_key is not None:
+            self._next_sign_clock_s = mono + _SIGNING_CLOCK_EVERY_S
+            ts = signing_timestamp(self._wall())
+            for lk in self._links.values():
+                lk.refresh_signing_time(ts)
         for lk in self._links.values():
-            for data, addr in lk.receive(self._cfg.max_datagrams_per_poll, self._cfg.allow_non_loopback):
+            for data, addr in lk.receive(self._cfg.max_datagrams_per_poll, self._cfg.allow_non_loopback,
+                                         self._cfg.peer_datagrams_per_poll):
                 self._handle_datagram(lk, data, addr)
+        if mono >= self._next_expire_s:
+            self._next_expire_s = mono + _EXPIRE_EVERY_S
+            pinned = self._pinned_check(mono)
+            for lk in self._links.values():
+                before = lk.peers.peer_count
+                lk.peers.expire(mono, lambda a, lk=lk: pinned(lk.name, a))
+                if lk.peers.peer_count != before:
+                    self._earliest_due_us = None
         self._commands.expire(self._now_us)
-        for lk in self._links.values():
-            self._param_protocol.send_batch(lk)
+        self._param_protocol.send_batches()
         self._send_streams()
 
     # ------------------------------------------------------------------ receive and dispatch
     def _targets(self, link: str | None) -> list[UdpLink]:
         return list(self._links.values()) if link is None else [self._links[link]]
+
+    def _pinned_check(self, mono: float) -> Callable[[str, tuple[str, int]], bool]:
+        active = self._arbiter.active(mono)
+        return lambda link, addr: active is not None and active == (link, addr[0], addr[1])
+
+    def _refused_packet(self, lk: UdpLink, addr: tuple[str, int]) -> None:
+        """An unsigned (not allowed), wrongly signed or replayed packet: counted; logged at most every 10 s."""
+        self._stats.rx_bad_signature += 1
+        if self._mono >= self._next_refused_log_s:
+            self._next_refused_log_s = self._mono + _REFUSED_LOG_EVERY_S
+            n = self._stats.rx_bad_signature - self._refused_logged
+            self._refused_logged = self._stats.rx_bad_signature
+            _log.warning("GCS link %s: %d packet(s) refused (unsigned, bad signature or replayed), the last from "
+                         "%s:%d", lk.name, n, addr[0], addr[1])
 
     def _handle_datagram(self, lk: UdpLink, data: bytes, addr: tuple[str, int]) -> None:
         self._earliest_due_us = None  # whatever it carries may change stream rates or intervals
@@ -228,13 +332,23 @@ class GcsEndpoint:
             self._stats.rx_truncated += 1
         lk.reset_parser()
         valid = []
+        signing_on = self._signing_key is not None
         for m in msgs:
             mtype = m.get_type()
             if mtype == "BAD_DATA":
+                reason = str(getattr(m, "reason", ""))
+                if "signature" in reason:
+                    self._refused_packet(lk, addr)
+                    continue
                 self._stats.rx_bad_data += 1
-                if "CRC" in str(getattr(m, "reason", "")):
+                if "CRC" in reason:
                     self._stats.rx_bad_crc += 1
                 continue
+            if signing_on and not m.get_signed():
+                if m.get_msgId() not in signing.ALLOWED_UNSIGNED:  # the parser refuses these already
+                    self._refused_packet(lk, addr)
+                    continue
+                self._stats.rx_unsigned_allowed += 1
             if mtype.startswith("UNKNOWN_"):
                 self._stats.rx_unknown_messages += 1
                 continue
@@ -242,9 +356,23 @@ class GcsEndpoint:
                 self._stats.rx_own_sysid += 1
                 continue
             valid.append(m)
-        if valid:
-            lk.remote = (addr[0], addr[1])
-            lk.remote_learned = True
+        if not valid:
+            return
+        addr = (addr[0], addr[1])
+        dest: Destination | None
+        if not signing_on or any(m.get_signed() for m in valid):
+            # A ground station heard from: it gets the telemetry from now on (with signing on: only one that signs).
+            before = lk.peers.peer_count
+            evicted = lk.peers.evictions
+            dest = lk.peers.heard(addr, self._mono, lambda a: self._pinned_check(self._mono)(lk.name, a))
+            self._stats.peers_evicted += lk.peers.evictions - evicted
+            self._arbiter.heard((lk.name, addr[0], addr[1]), self._mono)
+            if lk.peers.peer_count != before:
+                self._earliest_due_us = None
+        else:
+            dest = lk.peers.get(addr)  # an allowed unsigned message (HEARTBEAT): heard, not a new peer
+            if dest is None:
+                dest = Destination(addr, lk._make_encoder(addr))
         for m in valid:
             self._stats.rx_messages += 1
             self._track_sequence(lk, m)
@@ -253,7 +381,7 @@ class GcsEndpoint:
                 self._stats.unhandled_messages += 1
                 continue
             try:
-                handler(lk, m)
+                handler(lk.sender_for(dest, m.get_signed(), m.get_srcSystem()), m)
             except Exception as exc:  # noqa: BLE001 - one bad message cannot kill the link
                 self._handler_error(m.get_type(), exc)
 
@@ -281,12 +409,14 @@ class GcsEndpoint:
     def _on_param_changed(self, name: str, value: float) -> None:
         if name in STREAM_RATE_PARAMS:
             for lk in self._links.values():
-                for msg_id, s in self._streams.items():
-                    if s.rate_param == name:
-                        lk.next_due_us.pop(msg_id, None)
+                for dest in lk.peers.destinations():
+                    for msg_id, s in self._streams.items():
+                        if s.rate_param == name:
+                            dest.next_due_us.pop(msg_id, None)
+            self._earliest_due_us = None
 
-    def _interval_us(self, lk: UdpLink, msg_id: int) -> int | None:
-        """Interval of a stream on a link in us, None if disabled."""
+    def _interval_us(self, lk: Destination | Sender, msg_id: int) -> int | None:
+        """Interval of a stream to one destination in us, None if disabled."""
         override = lk.interval_override_us.get(msg_id)
         if override is not None:
             return None if override < 0 else override
@@ -323,7 +453,7 @@ class GcsEndpoint:
         s = self._streams[msg_id]
         count = (self._esc_count + 1) & 0xFFFF if s.counts_esc else self._esc_count
         inputs = StreamInputs(self._stats.rx_messages, sum(self._stats.seq_gaps.values()), self._stats.rx_bad_data,
-                              count, time.time_ns() // 1000)
+                              count, int(self._wall() * 1e6))
         msgs = s.build(tel, self._now_us, inputs)
         self._esc_count = count
         return msgs
@@ -332,9 +462,9 @@ class GcsEndpoint:
         now = self._now_us
         if self._earliest_due_us is not None and now < self._earliest_due_us:
             return  # nothing due (the common poll): skip the scan of every stream on every link
-        due: list[tuple[UdpLink, int]] = []
+        due: list[tuple[Destination, int]] = []
         earliest = math.inf
-        for lk in self._links.values():
+        for lk in (d for link in self._links.values() for d in link.peers.destinations()):
             for msg_id in self._streams:
                 interval = self._interval_us(lk, msg_id)
                 if interval is None:
@@ -381,10 +511,10 @@ class GcsEndpoint:
                     lk.next_due_us[msg_id] = retry
                     self._earliest_due_us = min(self._earliest_due_us, retry)
             for msg in built[msg_id]:
-                lk.send(msg)
+                lk.mav.send(msg)
 
     # ------------------------------------------------------------------ commands about the streams
-    def _cmd_set_message_interval(self, lk: UdpLink, cmd: Command) -> CommandReply:
+    def _cmd_set_message_interval(self, lk: Sender, cmd: Command) -> CommandReply:
         msg_id = as_int(cmd.p[0])
         if msg_id not in self._streams:
             return final(mavlink.MAV_RESULT_DENIED, f"set message interval: message {cmd.p[0]:g} is not a stream")
@@ -400,14 +530,18 @@ class GcsEndpoint:
         lk.next_due_us.pop(msg_id, None)
         return final(mavlink.MAV_RESULT_ACCEPTED)
 
-    def _cmd_get_message_interval(self, lk: UdpLink, cmd: Command) -> CommandReply:
+    def _cmd_get_message_interval(self, lk: Sender, cmd: Command) -> CommandReply:
         msg_id = as_int(cmd.p[0])
         if msg_id is None or not 0 <= msg_id < 2**24:
             return final(mavlink.MAV_RESULT_DENIED, f"get message interval: bad message id {cmd.p[0]:g}")
-        interval = self.message_interval_us(lk.name, msg_id)
+        if msg_id not in self._streams:
+            interval = 0
+        else:
+            iv = self._interval_us(lk, msg_id)
+            interval = -1 if iv is None else iv
         return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), [mavlink.MAVLink_message_interval_message(msg_id, interval)]
 
-    def _cmd_request_message(self, lk: UdpLink, cmd: Command) -> CommandReply:
+    def _cmd_request_message(self, lk: Sender, cmd: Command) -> CommandReply:
         msg_id = as_int(cmd.p[0])
         if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), [autopilot_version_message(self._cfg)]
@@ -436,3 +570,64 @@ class GcsEndpoint:
         # read about each one). Counted in GcsStats.messages_not_available.
         self._stats.messages_not_available += 1
         return final(mavlink.MAV_RESULT_DENIED)
+
+    # ------------------------------------------------------------------ control and signing
+    def _on_change_operator_control(self, lk: Sender, m) -> None:
+        """CHANGE_OPERATOR_CONTROL: control_request 0 takes control now (a deliberate take-over; every ground
+        station is told), 1 gives it up. The passkey is ignored: signing is the authentication. Answered with
+        CHANGE_OPERATOR_CONTROL_ACK (ack 0 done, 3 'already under control' for a release by another one)."""
+        if m.target_system not in (0, self._cfg.system_id):
+            self._stats.not_for_us += 1
+            return
+        now = self._clock()
+        if m.control_request == 0:
+            text = self._arbiter.take_over(lk.peer, now)
+            self._stats.control_changes += 1
+            ack = 0
+            self.statustext(mavlink.MAV_SEVERITY_NOTICE, text)
+        elif m.control_request == 1:
+            ack = 0 if self._arbiter.release(lk.peer, now) else 3
+            if ack == 0:
+                self.statustext(mavlink.MAV_SEVERITY_NOTICE, f"pilot: GCS {peer_label(lk.peer)} released control")
+        else:
+            ack = 3
+            self.refusal(lk, f"control: request {m.control_request} is not 0 (take) or 1 (release)")
+        lk.send(mavlink.MAVLink_change_operator_control_ack_message(lk.src_sys, m.control_request & 0xFF, ack))
+
+    def _set_signing(self, key: SigningKey | None, timestamp: int = 0) -> None:
+        self._signing_key = key
+        ts = max(int(timestamp), signing_timestamp(self._wall()))
+        for lk in self._links.values():
+            lk.set_signing(key, ts)
+        if key is None:
+            _log.warning("GCS: MAVLink signing OFF")
+        else:
+            _log.info("GCS: MAVLink signing on (key %s)", key.fingerprint)
+
+    def _on_setup_signing(self, lk: Sender, m) -> None:
+        """SETUP_SIGNING (see ``signing.setup_signing_action``): the key is never logged nor echoed."""
+        if not self._cfg.is_target(m.target_system, m.target_component):
+            self._stats.not_for_us += 1
+            return
+        self._stats.setup_signing += 1
+        secret = bytes(bytearray(m.secret_key))
+        zero = secret == bytes(len(secret))
+        if zero and self._signing_key is None:
+            return  # "signing off" to a vehicle that does not sign: nothing to do, nobody to refuse
+        allowed = self.request_control(lk)
+        self._fetch_telemetry()
+        armed = self._telemetry is not None and self._telemetry.armed  # the last good snapshot if none now
+        action, text = setup_signing_action(self._signing_key, secret, armed, self._cfg.remote_bound, allowed)
+        if not allowed:
+            return  # request_control has told the sender
+        if action is SetupAction.REFUSE:
+            self.refusal(lk, text)
+            return
+        if action is SetupAction.CONFIRM:
+            for link in self._links.values():
+                link.refresh_signing_time(int(m.initial_timestamp))
+            self.refusal(lk, text, mavlink.MAV_SEVERITY_INFO)
+            return
+        # Announced before the change (so every ground station can still read it with the key it has).
+        self.statustext(mavlink.MAV_SEVERITY_NOTICE, text)
+        self._set_signing(None if action is SetupAction.DISABLE else SigningKey(secret), int(m.initial_timestamp))

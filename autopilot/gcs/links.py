@@ -2,8 +2,9 @@
 
 Inputs: a ``LinkConfig``; datagrams arriving on the bound socket.
 Outputs: ``(data, address)`` pairs from ``UdpLink.receive``; datagrams sent by pymavlink through the
-link's own ``MAVLink`` encoder (so each link has its own sequence numbers).
-Counters: the datagram, byte, address and socket-error counters of the shared ``GcsStats``.
+encoder of each destination (``peers.Destination``: the default remote and every ground station heard from
+recently, each with its own sequence numbers and, with signing on, its own signing timestamps).
+Counters: the datagram, byte, address, budget and socket-error counters of the shared ``GcsStats``.
 """
 
 from __future__ import annotations
@@ -15,6 +16,10 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from autopilot.gcs import signing
+from autopilot.gcs.peers import Destination, PeerId, PeerTable
+from autopilot.gcs.signing import SigningKey, VerifyingMAVLink
 
 if TYPE_CHECKING:
     from autopilot.gcs.config import GcsStats
@@ -65,19 +70,72 @@ API_LINK = LinkConfig("api", "127.0.0.1", 14580, "127.0.0.1", 14540)
 """PX4 SITL's offboard/API link: MAVSDK and MAVROS listen on 14540."""
 
 
-class UdpLink:
-    """One non-blocking UDP socket with its own MAVLink encoder/parser (so each link has its own sequence).
+class _Sink:
+    """The file pymavlink's encoder writes to: one datagram to one address."""
 
-    Per-link stream state, owned by the endpoint's scheduler: ``interval_override_us`` (msg id -> -1
-    disabled, or an interval set by MAV_CMD_SET_MESSAGE_INTERVAL) and ``next_due_us`` (msg id -> sim time).
+    __slots__ = ("sock", "addr", "stats")
+
+    def __init__(self, sock: socket.socket, addr: tuple[str, int], stats: GcsStats) -> None:
+        self.sock, self.addr, self.stats = sock, addr, stats
+
+    def write(self, buf: bytes) -> None:
+        try:
+            self.sock.sendto(buf, self.addr)
+            self.stats.tx_messages += 1
+        except OSError:
+            self.stats.tx_errors += 1
+
+
+class Sender:
+    """The ground station a message came from, as a handler sees it: ``name`` (the link's), ``addr``,
+    ``send(msg)`` (a reply: to that ground station only) and its stream schedule (``interval_override_us``,
+    ``next_due_us``). ``signed``: the message that made this view carried a valid signature."""
+
+    __slots__ = ("link", "dest", "signed", "src_sys")
+
+    def __init__(self, link: UdpLink, dest: Destination, signed: bool = False, src_sys: int = 0) -> None:
+        self.link, self.dest, self.signed, self.src_sys = link, dest, signed, src_sys
+
+    @property
+    def name(self) -> str:
+        return self.link.name
+
+    @property
+    def addr(self) -> tuple[str, int]:
+        return self.dest.addr
+
+    @property
+    def peer(self) -> PeerId:
+        return (self.link.name, self.dest.addr[0], self.dest.addr[1])
+
+    @property
+    def interval_override_us(self) -> dict[int, int]:
+        return self.dest.interval_override_us
+
+    @property
+    def next_due_us(self) -> dict[int, int]:
+        return self.dest.next_due_us
+
+    def send(self, msg) -> None:
+        self.dest.mav.send(msg)
+
+
+class UdpLink:
+    """One non-blocking UDP socket: a MAVLink parser (checking signatures when signing is on) and a table of
+    destinations, each with its own encoder (``peers.PeerTable``).
+
+    ``send(msg)`` goes to every destination; a handler replies through its ``Sender``.
     """
 
-    def __init__(self, cfg: LinkConfig, system_id: int, component_id: int, stats: GcsStats) -> None:
+    def __init__(self, cfg: LinkConfig, system_id: int, component_id: int, stats: GcsStats, *,
+                 link_id: int = 0, max_peers: int = 8, peer_timeout_s: float = 5.0) -> None:
         self.cfg = cfg
         self.name = cfg.name
         self.stats = stats
-        self.remote: tuple[str, int] = (cfg.remote_host, cfg.remote_port)
-        self.remote_learned = False
+        self.system_id, self.component_id = system_id, component_id
+        self.link_id = link_id
+        self._key: SigningKey | None = None
+        self._sign_ts = 0
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.sock.setblocking(False)
@@ -85,29 +143,66 @@ class UdpLink:
         except OSError:
             self.sock.close()
             raise
-        self.mav = mavlink.MAVLink(self, srcSystem=system_id, srcComponent=component_id)
+        self.mav = VerifyingMAVLink(None, srcSystem=system_id, srcComponent=component_id)  # the parser
         self.mav.robust_parsing = True
-        self.interval_override_us: dict[int, int] = {}  # msg id -> -1 (disabled) or interval
-        self.next_due_us: dict[int, int] = {}
+        self.peers = PeerTable((cfg.remote_host, cfg.remote_port), self._make_encoder, max_peers, peer_timeout_s)
 
-    # file-like interface for pymavlink's MAVLink.send
-    def write(self, buf: bytes) -> None:
-        try:
-            self.sock.sendto(buf, self.remote)
-            self.stats.tx_messages += 1
-        except OSError:
-            self.stats.tx_errors += 1
+    def _make_encoder(self, addr: tuple[str, int]) -> mavlink.MAVLink:
+        mav = mavlink.MAVLink(_Sink(self.sock, addr, self.stats), srcSystem=self.system_id,
+                              srcComponent=self.component_id)
+        if self._key is not None:
+            signing.enable(mav, self._key, self.link_id, self._sign_ts)
+        return mav
+
+    # ---------------------------------------------------------------- signing
+    @property
+    def signing_key(self) -> SigningKey | None:
+        return self._key
+
+    def set_signing(self, key: SigningKey | None, timestamp: int) -> None:
+        """Sign (and check) everything with ``key`` from now on; None: signing off."""
+        self._key = key
+        self._sign_ts = timestamp
+        for mav in [self.mav, *(d.mav for d in self.peers.destinations())]:
+            if key is None:
+                signing.disable(mav)
+            else:
+                signing.enable(mav, key, self.link_id, timestamp)
+
+    def refresh_signing_time(self, timestamp: int) -> None:
+        """Keep every encoder's (and the parser's) signing clock at least ``timestamp``."""
+        if self._key is None:
+            return
+        self._sign_ts = max(self._sign_ts, timestamp)
+        signing.refresh_timestamp(self.mav, timestamp)
+        for d in self.peers.destinations():
+            signing.refresh_timestamp(d.mav, timestamp)
+
+    # ---------------------------------------------------------------- sending
+    @property
+    def remote(self) -> tuple[str, int]:
+        """Where replies to 'the' ground station go: the one heard from last, else the default remote."""
+        return self.peers.current().addr
 
     def send(self, msg) -> None:
-        self.mav.send(msg)
+        """To every destination (the default remote and every live ground station)."""
+        for d in self.peers.destinations():
+            d.mav.send(msg)
 
-    def receive(self, max_datagrams: int, allow_non_loopback: bool) -> Iterator[tuple[bytes, tuple[str, int]]]:
-        """Yield up to ``max_datagrams`` pending datagrams with their sender, stopping when none is left.
+    def sender_for(self, dest: Destination, signed: bool = False, src_sys: int = 0) -> Sender:
+        return Sender(self, dest, signed, src_sys)
+
+    def receive(self, max_datagrams: int, allow_non_loopback: bool,
+                per_peer: int | None = None) -> Iterator[tuple[bytes, tuple[str, int]]]:
+        """Yield up to ``max_datagrams`` pending datagrams with their sender, stopping when none is left;
+        at most ``per_peer`` of them from any one address (the rest are read and dropped, so a flood from
+        one address cannot starve another).
 
         Counted: every datagram read (rx_datagrams, rx_bytes), those from a non-loopback sender that are
-        dropped unless allowed (rx_dropped_address), socket errors (tx_errors: on UDP they report an
-        earlier send).
+        dropped unless allowed (rx_dropped_address), those over an address's budget (rx_dropped_budget),
+        socket errors (tx_errors: on UDP they report an earlier send).
         """
+        taken: dict[tuple[str, int], int] = {}
         for _ in range(max_datagrams):
             try:
                 data, addr = self.sock.recvfrom(UDP_MAX)
@@ -125,6 +220,12 @@ class UdpLink:
             if not allow_non_loopback and not ipaddress.ip_address(addr[0]).is_loopback:
                 self.stats.rx_dropped_address += 1
                 continue
+            if per_peer is not None:
+                n = taken.get(addr, 0)
+                if n >= per_peer:
+                    self.stats.rx_dropped_budget += 1
+                    continue
+                taken[addr] = n + 1
             yield data, addr
 
     def reset_parser(self) -> None:

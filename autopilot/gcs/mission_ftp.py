@@ -3,7 +3,7 @@
 Inputs: MISSION_REQUEST_LIST, MISSION_CLEAR_ALL, MISSION_COUNT, MISSION_REQUEST(_INT) and
 FILE_TRANSFER_PROTOCOL (through the endpoint's dispatch table).
 Outputs: MISSION_COUNT 0 and MISSION_ACK answers for every mission type (mission, fence, rally), a
-STATUSTEXT when a non-empty upload is refused, and an FTP NAK (FileNotFound) for every FTP request.
+STATUSTEXT to the sender when a non-empty upload is refused, and an FTP NAK (FileNotFound) for every FTP request.
 Counters: not_for_us. No state.
 """
 
@@ -14,7 +14,7 @@ from collections.abc import Callable
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from autopilot.gcs.config import GcsConfig, GcsStats
-from autopilot.gcs.links import UdpLink
+from autopilot.gcs.links import Sender
 
 FTP_OPCODE_NAK = 129
 FTP_ERR_FILE_NOT_FOUND = 10
@@ -42,29 +42,29 @@ def ftp_nak_payload(request: bytes) -> list[int] | None:
 class MissionFtp:
     """Handlers of the (empty) mission protocol and of FTP requests.
 
-    ``statustext(severity, text, link=None)`` is the endpoint's STATUSTEXT sender.
+    ``refusal(sender, text)`` is the endpoint's (rate-limited) STATUSTEXT to one ground station.
     """
 
-    def __init__(self, config: GcsConfig, stats: GcsStats, statustext: Callable[..., None]) -> None:
+    def __init__(self, config: GcsConfig, stats: GcsStats, refusal: Callable[..., None]) -> None:
         self._cfg = config
         self._stats = stats
-        self._statustext = statustext
+        self._refusal = refusal
 
-    def on_mission_request_list(self, lk: UdpLink, m) -> None:
+    def on_mission_request_list(self, lk: Sender, m) -> None:
         if not self._cfg.is_target(m.target_system, m.target_component):
             self._stats.not_for_us += 1
             return
         lk.send(mavlink.MAVLink_mission_count_message(
             m.get_srcSystem(), m.get_srcComponent(), 0, getattr(m, "mission_type", 0)))
 
-    def on_mission_clear_all(self, lk: UdpLink, m) -> None:
+    def on_mission_clear_all(self, lk: Sender, m) -> None:
         if not self._cfg.is_target(m.target_system, m.target_component):
             self._stats.not_for_us += 1
             return
         lk.send(mavlink.MAVLink_mission_ack_message(
             m.get_srcSystem(), m.get_srcComponent(), mavlink.MAV_MISSION_ACCEPTED, getattr(m, "mission_type", 0)))
 
-    def on_mission_count(self, lk: UdpLink, m) -> None:
+    def on_mission_count(self, lk: Sender, m) -> None:
         """An upload: an empty one is accepted, anything else is MAV_MISSION_UNSUPPORTED."""
         if not self._cfg.is_target(m.target_system, m.target_component):
             self._stats.not_for_us += 1
@@ -73,9 +73,9 @@ class MissionFtp:
         lk.send(mavlink.MAVLink_mission_ack_message(
             m.get_srcSystem(), m.get_srcComponent(), result, getattr(m, "mission_type", 0)))
         if m.count != 0:
-            self._statustext(mavlink.MAV_SEVERITY_WARNING, "missions are not supported (hover only)", link=lk.name)
+            self._refusal(lk, "missions are not supported (hover only)")
 
-    def on_mission_request(self, lk: UdpLink, m) -> None:
+    def on_mission_request(self, lk: Sender, m) -> None:
         """There are no items to request."""
         if not self._cfg.is_target(m.target_system, m.target_component):
             self._stats.not_for_us += 1
@@ -84,7 +84,7 @@ class MissionFtp:
             m.get_srcSystem(), m.get_srcComponent(), mavlink.MAV_MISSION_INVALID_SEQUENCE,
             getattr(m, "mission_type", 0)))
 
-    def on_ftp(self, lk: UdpLink, m) -> None:
+    def on_ftp(self, lk: Sender, m) -> None:
         """MAVLink FTP is not supported: answer every request with a NAK (FileNotFound) at once, so a
         client that tries FTP first (MAVProxy's parameter download) falls back without waiting for its
         retries to time out. Requests whose payload is too short are dropped."""

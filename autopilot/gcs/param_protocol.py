@@ -1,9 +1,12 @@
 """MAVLink parameter protocol: PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET -> PARAM_VALUE.
 
 Inputs: the three request messages (through the endpoint's dispatch table) and the ``ParamStore``.
-Outputs: PARAM_VALUE (every parameter as MAV_PARAM_TYPE_REAL32; a list transfer is sent in batches of
-``GcsConfig.params_per_poll`` per link per poll), STATUSTEXT warnings for refused requests.
-State: the PARAM_VALUE queue of each link's list transfer in progress.
+Outputs: PARAM_VALUE (every parameter as MAV_PARAM_TYPE_REAL32; a list transfer is sent to the ground
+station that asked, in batches of ``GcsConfig.params_per_poll`` per poll; the value held after a PARAM_SET
+to every ground station), STATUSTEXT warnings for refused requests (to the sender only, rate-limited by the
+endpoint; a parameter name we do not know is never echoed as sent: ``printable_name``).
+Control: a PARAM_SET goes through ``gate(sender)`` first (only the controlling ground station sets).
+State: the PARAM_VALUE queue of each ground station's list transfer in progress.
 Counters: not_for_us, param_sets_accepted, param_sets_refused.
 """
 
@@ -17,7 +20,7 @@ from collections.abc import Callable
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from autopilot.gcs.config import GcsConfig, GcsStats
-from autopilot.gcs.links import UdpLink
+from autopilot.gcs.links import Sender
 from autopilot.params import ParamStore
 
 PARAM_INT_TYPES = {
@@ -71,6 +74,16 @@ def decode_param_set_value(params: ParamStore, name: str, raw: float, param_type
     return None, f"{name}: {raw:g} is not a {_TYPE_NAMES[param_type]} value"
 
 
+_NAME_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_")
+
+
+def printable_name(name: object) -> str:
+    """A client's parameter name as we may print it: at most 16 characters (the field's size), every character
+    outside A-Z a-z 0-9 _ shown as '?', so a refusal text never carries a client's text verbatim."""
+    text = name if isinstance(name, str) else bytes(name or b"").decode("ascii", errors="replace")
+    return "".join(c if c in _NAME_CHARS else "?" for c in text[:16])
+
+
 _INT_RANGE = {"<B": (0, 2**8 - 1), "<b": (-(2**7), 2**7 - 1), "<H": (0, 2**16 - 1), "<h": (-(2**15), 2**15 - 1),
               "<I": (0, 2**32 - 1), "<i": (-(2**31), 2**31 - 1)}
 _TYPE_NAMES = {t: mavlink.enums["MAV_PARAM_TYPE"][t].name.removeprefix("MAV_PARAM_TYPE_") for t in PARAM_INT_TYPES}
@@ -79,8 +92,9 @@ _TYPE_NAMES = {t: mavlink.enums["MAV_PARAM_TYPE"][t].name.removeprefix("MAV_PARA
 class ParamProtocol:
     """The parameter-protocol handlers of the endpoint.
 
-    ``statustext(severity, text, link=None)`` and ``broadcast(msg)`` are the endpoint's senders: a
-    PARAM_SET's answer goes to every link, so every ground station stays in sync.
+    ``refusal(sender, text)`` (a rate-limited text to one ground station) and ``broadcast(msg)`` (to every
+    ground station) are the endpoint's senders: a PARAM_SET's answer goes to every ground station, so every one
+    stays in sync; ``gate(sender) -> bool`` says whether a PARAM_SET from ``sender`` may go on.
     """
 
     def __init__(
@@ -88,57 +102,66 @@ class ParamProtocol:
         params: ParamStore,
         config: GcsConfig,
         stats: GcsStats,
-        statustext: Callable[..., None],
+        refusal: Callable[..., None],
         broadcast: Callable[[object], None],
+        gate: Callable[[Sender], bool] | None = None,
     ) -> None:
         self._params = params
         self._cfg = config
         self._stats = stats
-        self._statustext = statustext
+        self._refusal = refusal
         self._broadcast = broadcast
-        self._queues: dict[str, deque[int]] = {}
+        self._gate = gate or (lambda sender: True)
+        self._queues: dict[tuple, tuple[Sender, deque[int]]] = {}
 
-    def on_request_list(self, lk: UdpLink, m) -> None:
-        """Start (or restart) the list transfer on ``lk``; it is sent by ``send_batch``."""
+    def on_request_list(self, lk: Sender, m) -> None:
+        """Start (or restart) the list transfer to ``lk``; it is sent by ``send_batches``."""
         if not self._cfg.is_target(m.target_system, m.target_component):
             self._stats.not_for_us += 1
             return
-        self._queues[lk.name] = deque(range(self._params.count))
+        self._queues[lk.peer] = (lk, deque(range(self._params.count)))
+        while len(self._queues) > 4 * self._cfg.max_peers:  # bounded: the oldest transfer is dropped
+            self._queues.pop(next(iter(self._queues)))
 
-    def send_batch(self, lk: UdpLink) -> None:
-        """Send the next ``params_per_poll`` PARAM_VALUE of the list transfer on ``lk``, if any."""
-        queue = self._queues.get(lk.name)
-        for _ in range(self._cfg.params_per_poll):
+    def send_batches(self) -> None:
+        """Send the next ``params_per_poll`` PARAM_VALUE of every list transfer in progress."""
+        for key in list(self._queues):
+            sender, queue = self._queues[key]
+            for _ in range(self._cfg.params_per_poll):
+                if not queue:
+                    break
+                sender.send(param_value_message(self._params, queue.popleft()))
             if not queue:
-                return
-            lk.send(param_value_message(self._params, queue.popleft()))
+                del self._queues[key]
 
-    def on_request_read(self, lk: UdpLink, m) -> None:
+    def on_request_read(self, lk: Sender, m) -> None:
         if not self._cfg.is_target(m.target_system, m.target_component):
             self._stats.not_for_us += 1
             return
         if m.param_index >= 0:
             if m.param_index >= self._params.count:
-                self._statustext(mavlink.MAV_SEVERITY_WARNING,
-                                 f"PARAM_REQUEST_READ: no parameter index {m.param_index}", link=lk.name)
+                self._refusal(lk, f"PARAM_REQUEST_READ: no parameter index {m.param_index}")
                 return
             lk.send(param_value_message(self._params, m.param_index))
             return
         name = m.param_id
         if name not in self._params:
-            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"PARAM_REQUEST_READ: unknown parameter {name!r}",
-                             link=lk.name)
+            self._refusal(lk, f"PARAM_REQUEST_READ: unknown parameter '{printable_name(name)}'")
             return
         lk.send(param_value_message(self._params, self._params.index(name)))
 
-    def on_set(self, lk: UdpLink, m) -> None:
+    def on_set(self, lk: Sender, m) -> None:
         if not self._cfg.is_target(m.target_system, m.target_component):
             self._stats.not_for_us += 1
             return
         name = m.param_id
         if name not in self._params:
             self._stats.param_sets_refused += 1
-            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"param rejected: unknown {name!r}")
+            self._refusal(lk, f"param rejected: unknown '{printable_name(name)}'")
+            return
+        if not self._gate(lk):
+            self._stats.param_sets_refused += 1
+            lk.send(param_value_message(self._params, self._params.index(name)))  # the value stays
             return
         value, reason = decode_param_set_value(self._params, name, m.param_value, m.param_type)
         if value is None:
@@ -153,4 +176,4 @@ class ParamProtocol:
         # Broadcast the value now held (new on success, old on refusal) so every GCS stays in sync.
         self._broadcast(param_value_message(self._params, self._params.index(name)))
         if not result_ok:
-            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"param rejected: {text}")
+            self._refusal(lk, f"param rejected: {text}")

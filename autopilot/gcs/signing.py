@@ -1,0 +1,216 @@
+"""MAVLink 2 message signing: the key, its file, the accept rule, and pymavlink's signing with one fix.
+
+The signing itself is pymavlink's (``MAVLink.signing``: SHA-256 over key + packet, 48-bit timestamp in
+10 us units since 2015-01-01, per-stream replay check on (link id, system id, component id)); this module
+only feeds it and decides what it does not:
+
+- ``SigningKey``: 32 bytes, validated; its ``repr``/``str`` never show it (so a log line cannot).
+- ``load_key_file(path)``: a key file is either exactly 32 raw bytes, or one line of text, the passphrase,
+  hashed with SHA-256 as MAVProxy's ``signing setup`` / ``signing key`` does (so the same passphrase works
+  in both). The file must be a regular file readable by us and by nobody else (mode ``0600`` or ``0400``).
+  Every problem is a ``SigningKeyError`` with one line that never contains the key.
+- ``ALLOWED_UNSIGNED``: the messages accepted unsigned while signing is on (HEARTBEAT, RADIO_STATUS and
+  RADIO, as the spec suggests and MAVProxy and ArduPilot do): they change nothing on this vehicle. Every
+  other unsigned, wrongly signed or replayed packet is dropped by the parser, counted, never dispatched.
+- ``VerifyingMAVLink``: pymavlink's ``MAVLink`` whose ``check_signature`` no longer lets a packet with a
+  *bad* signature move a stream's last timestamp (pymavlink 2.4.50 stores the timestamp before it checks
+  the hash, so one forged packet with timestamp 2**48-1 would lock the real ground station out).
+- ``enable(mav, key, link_id, timestamp)`` / ``disable(mav)``: what ``mavfile.setup_signing`` does, for a
+  bare ``MAVLink`` object (the endpoint's links are not ``mavfile``\\ s).
+- ``setup_signing_action``: the pure rule for a SETUP_SIGNING message (see its docstring).
+
+Signing authenticates; it does not encrypt: telemetry can still be read by anyone on the path.
+"""
+
+from __future__ import annotations
+
+import enum
+import hashlib
+import os
+import stat
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+KEY_LEN = 32
+MAX_PASSPHRASE_FILE = 1024
+"""Bytes; a key file longer than this is refused (it is not a passphrase)."""
+SIGNING_EPOCH_S = 1420070400
+"""2015-01-01T00:00:00Z, the origin of MAVLink signing timestamps."""
+ALLOWED_UNSIGNED = frozenset({
+    mavlink.MAVLINK_MSG_ID_HEARTBEAT,
+    mavlink.MAVLINK_MSG_ID_RADIO_STATUS,
+    mavlink.MAVLINK_MSG_ID_RADIO,
+})
+"""Message ids accepted without a valid signature while signing is on (they change nothing here)."""
+
+
+class SigningKeyError(ValueError):
+    """A key file that cannot be used (one line, never the key)."""
+
+
+@dataclass(frozen=True)
+class SigningKey:
+    """A MAVLink 2 secret key: exactly 32 bytes. Printing it shows a short fingerprint, never the key."""
+
+    secret: bytes
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.secret, bytes) or len(self.secret) != KEY_LEN:
+            raise SigningKeyError(f"a signing key is {KEY_LEN} bytes")
+        if self.secret == bytes(KEY_LEN):
+            raise SigningKeyError("an all-zero signing key means 'signing off' in SETUP_SIGNING; use another key")
+
+    @classmethod
+    def from_passphrase(cls, passphrase: str) -> SigningKey:
+        """SHA-256 of the ASCII passphrase (MAVProxy's ``passphrase_to_key``)."""
+        if not passphrase or not passphrase.isascii() or any(c.isspace() for c in passphrase):
+            raise SigningKeyError("a passphrase is ASCII without spaces (as MAVProxy's 'signing key' takes it)")
+        return cls(hashlib.sha256(passphrase.encode("ascii")).digest())
+
+    @property
+    def fingerprint(self) -> str:
+        """First 4 bytes of SHA-256(key), hex: tells two keys apart without revealing either."""
+        return hashlib.sha256(b"evtol-key-id" + self.secret).hexdigest()[:8]
+
+    def __repr__(self) -> str:
+        return f"SigningKey(fingerprint={self.fingerprint})"
+
+    __str__ = __repr__
+
+
+def load_key_file(path: str | os.PathLike) -> SigningKey:
+    """The key in ``path``: 32 raw bytes, or a one-line passphrase (hashed as MAVProxy does).
+
+    Refused (``SigningKeyError``): missing, not a regular file, unreadable, readable or writable by group or
+    others, empty, longer than ``MAX_PASSPHRASE_FILE`` bytes, or text that is not one ASCII line without spaces.
+    """
+    p = Path(path)
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        raise SigningKeyError(f"signing key file {p}: no such file") from None
+    except OSError as exc:
+        raise SigningKeyError(f"signing key file {p}: {exc.strerror}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise SigningKeyError(f"signing key file {p}: not a regular file")
+    if st.st_mode & 0o077:
+        raise SigningKeyError(f"signing key file {p}: mode {stat.S_IMODE(st.st_mode):04o} lets others read it; "
+                              f"chmod 600 {p}")
+    if st.st_size == 0 or st.st_size > MAX_PASSPHRASE_FILE:
+        raise SigningKeyError(f"signing key file {p}: {st.st_size} bytes; expected {KEY_LEN} raw bytes or one "
+                              "passphrase line")
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise SigningKeyError(f"signing key file {p}: {exc.strerror}") from None
+    if len(data) == KEY_LEN:
+        return SigningKey(data)
+    text = data.decode("ascii", errors="replace")
+    lines = text.splitlines()
+    if len(lines) != 1 or text.rstrip("\r\n") != lines[0]:
+        raise SigningKeyError(f"signing key file {p}: expected {KEY_LEN} raw bytes or exactly one passphrase line")
+    try:
+        return SigningKey.from_passphrase(lines[0])
+    except SigningKeyError as exc:
+        raise SigningKeyError(f"signing key file {p}: {exc}") from None
+
+
+def signing_timestamp(wall_s: float) -> int:
+    """MAVLink signing time for the Unix time ``wall_s``: 10 us units since 2015-01-01 (never negative)."""
+    return int(max(0.0, wall_s - SIGNING_EPOCH_S) * 100_000)
+
+
+def allow_unsigned(mav: mavlink.MAVLink, msg_id: int) -> bool:
+    """pymavlink's ``allow_unsigned_callback``: only ``ALLOWED_UNSIGNED``."""
+    return msg_id in ALLOWED_UNSIGNED
+
+
+def enable(mav: mavlink.MAVLink, key: SigningKey, link_id: int, timestamp: int,
+           allow: Callable[[mavlink.MAVLink, int], bool] = allow_unsigned) -> None:
+    """Sign everything ``mav`` sends and check everything it parses (``mavfile.setup_signing``'s fields)."""
+    if not 0 <= link_id <= 255:
+        raise ValueError(f"link_id must be 0..255, got {link_id!r}")
+    s = mav.signing
+    s.secret_key = key.secret
+    s.sign_outgoing = True
+    s.allow_unsigned_callback = allow
+    s.link_id = link_id
+    s.timestamp = max(int(s.timestamp or 0), int(timestamp))
+
+
+def disable(mav: mavlink.MAVLink) -> None:
+    """``mavfile.disable_signing``: send unsigned, accept everything."""
+    s = mav.signing
+    s.secret_key = None
+    s.sign_outgoing = False
+    s.allow_unsigned_callback = None
+    s.link_id = 0
+
+
+def refresh_timestamp(mav: mavlink.MAVLink, timestamp: int) -> None:
+    """Keep ``mav``'s next signing timestamp at least the clock's (as MAVProxy's idle task does), so an idle
+    link never sends timestamps a restarted receiver takes for a replay."""
+    if mav.signing.secret_key is not None and timestamp > mav.signing.timestamp:
+        mav.signing.timestamp = timestamp
+
+
+class VerifyingMAVLink(mavlink.MAVLink):
+    """pymavlink's ``MAVLink`` with one fix to ``check_signature``: a packet whose signature does not verify
+    leaves the stream's last timestamp as it was (pymavlink stores it before checking the hash)."""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:  # noqa: N803
+        stream = (msgbuf[-13], srcSystem, srcComponent)
+        known = self.signing.stream_timestamps
+        had, before = stream in known, known.get(stream)
+        ok = super().check_signature(msgbuf, srcSystem, srcComponent)
+        if not ok:
+            if had:
+                known[stream] = before
+            else:
+                known.pop(stream, None)
+        return ok
+
+
+class SetupAction(enum.Enum):
+    """What a SETUP_SIGNING asks for and is granted."""
+
+    REFUSE = "refuse"
+    CONFIRM = "confirm"  # the key we have: only the timestamp moves on
+    ENABLE = "enable"  # signing was off: on with the new key
+    CHANGE = "change"  # signing was on: the new key replaces it (this run only)
+    DISABLE = "disable"  # all-zero key: signing off
+
+
+def setup_signing_action(current: SigningKey | None, new_secret: bytes, armed: bool, remote_bound: bool,
+                         is_controller: bool) -> tuple[SetupAction, str]:
+    """The rule for SETUP_SIGNING (its packet already passed the parser: signed with the current key when
+    signing is on). Returns the action and a STATUSTEXT (never containing a key).
+
+    - while armed: refused (as ArduPilot: a key is not changed in flight);
+    - from a ground station that is not the controlling one: refused;
+    - all-zero key: turns signing off, except while a link is bound to a non-loopback address (signing is
+      what allows that binding);
+    - the key we already have: confirmed (the timestamp moves on);
+    - any other key: signing on with it, for this run only (the key file is not rewritten).
+    """
+    zero = new_secret == bytes(KEY_LEN)
+    if len(new_secret) != KEY_LEN:
+        return SetupAction.REFUSE, "signing: SETUP_SIGNING key is not 32 bytes"
+    if armed:
+        return SetupAction.REFUSE, "signing: key not changed while armed"
+    if not is_controller:
+        return SetupAction.REFUSE, "signing: only the controlling GCS may set the key"
+    if zero:
+        if current is None:
+            return SetupAction.CONFIRM, "signing: already off"
+        if remote_bound:
+            return SetupAction.REFUSE, "signing: stays on while bound to a non-loopback address"
+        return SetupAction.DISABLE, "signing: off (SETUP_SIGNING)"
+    if current is not None and new_secret == current.secret:
+        return SetupAction.CONFIRM, "signing: key confirmed"
+    if current is None:
+        return SetupAction.ENABLE, "signing: on (key from SETUP_SIGNING, this run only)"
+    return SetupAction.CHANGE, "signing: new key (SETUP_SIGNING, this run only)"
