@@ -215,6 +215,9 @@ def run_campaign(todo: list[tuple[int, RunSpec]], out: Path | None, cfg: engine.
     rows of this session."""
     sink = store.ResultsFile(out) if out is not None else None
     rows: list[dict] = []
+    # run_task of the module sitl.campaign, also under `python -m` (where this file is __main__): workers of an
+    # existing cluster then unpickle it by reference instead of looking for __main__ attributes.
+    from sitl.campaign import run_task as task
 
     def on_done(index: int, spec: RunSpec, row: dict | None, error: str | None, attempts: int) -> None:
         row = failed_row(spec, error or "") if row is None else row
@@ -227,14 +230,14 @@ def run_campaign(todo: list[tuple[int, RunSpec]], out: Path | None, cfg: engine.
 
     try:
         if cfg.serial:
-            engine.run_serial(todo, run_task, on_done)
+            engine.run_serial(todo, task, on_done)
         elif todo:
             try:
                 client, cluster = engine.connect(cfg)
             except engine.EngineError as exc:
                 raise CliError(str(exc)) from None
             try:
-                engine.run_dask(todo, run_task, on_done, client, cfg.deadline_s)
+                engine.run_dask(todo, task, on_done, client, cfg.deadline_s)
             except engine.EngineError as exc:
                 raise CliError(f"{exc}; {len(rows)} run(s) of this session are in {out}; --resume continues") from None
             finally:

@@ -120,14 +120,21 @@ def test_a_run_that_raises_or_kills_its_worker_is_retried_once_then_recorded_and
     assert rows[2]["attempts"] == 1 and rows[2]["error"] is None
 
 
-def test_the_local_cluster_listens_on_loopback_only():
+def test_an_existing_cluster_given_by_scheduler_listens_on_loopback_and_gives_the_same_rows(one_worker, tmp_path):
+    """A cluster started apart from the campaign (here in the test process), the campaign a real command line
+    given its address: the rows of the default LocalCluster."""
     client, cluster = engine.connect(engine.EngineConfig(workers=1))
     try:
-        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        address = cluster.scheduler_address
+        assert address.startswith("tcp://127.0.0.1:")
         workers = client.scheduler_info()["workers"]
         assert workers and all(a.startswith("tcp://127.0.0.1:") for a in workers)
+        out = tmp_path / "existing.csv"
+        p = _cli(*SMALL, "--scheduler", address, "--out", str(out), "--deadline", "300", timeout=300)
+        assert p.returncode == 0, p.stderr[-2000:]
     finally:
         engine.close(client, cluster)
+    assert store.comparable(store.read_rows(out)) == store.comparable(store.read_rows(one_worker))
 
 
 def test_a_row_replays_in_sitl_run_with_the_same_metrics(tmp_path, capsys):
@@ -242,3 +249,13 @@ def test_the_report_writes_markdown_figures_and_replay_files(one_worker, tmp_pat
     for fig in ("outcome_map.png", "altitude_loss.png", "peak_power_eq10.png", "envelope_survived.png"):
         assert (out / fig).stat().st_size > 1000
     assert md.count("python -m sitl.run --case ") == 3 and len(list((out / "cases").glob("*.toml"))) == 3
+
+
+def test_docs_name_every_axis_flag_and_outcome():
+    from sitl.campaigns.outcomes import OUTCOMES
+    from sitl.campaigns.spec import AXES
+
+    text = (REPO / "docs" / "campaigns.md").read_text()
+    missing = [a.flag for a in AXES if f"`{a.flag}`" not in text or f"`{a.name}`" not in text]
+    missing += [o for o in OUTCOMES if f"`{o}`" not in text]
+    assert not missing, missing
