@@ -18,8 +18,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import math
 import sys
+from pathlib import Path
 
-from autopilot import tunables
+from autopilot import persist, tunables
 from autopilot.app import Autopilot, AutopilotOptions
 from autopilot.battery import BatteryConfig
 from autopilot.config import PresetError, load_preset, preset_names
@@ -51,6 +52,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--reconnect-timeout", type=float, default=math.inf,
                     help="exit after this many seconds without the plant (default: retry forever)")
     add_busy_poll_option(ap, DEFAULT_BUSY_POLL_S, "poll the plant's links")
+    ap.add_argument("--state-file", type=Path, default=None, metavar="PATH",
+                    help="where the home is kept for a restart in flight (default: a per-user runtime file "
+                         "named after the HIL port, see autopilot.persist)")
+    ap.add_argument("--no-state-file", action="store_true", help="keep no home across a restart")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -83,7 +88,9 @@ def main(argv: list[str] | None = None) -> int:
         raise CliError(str(exc)) from None
     opts = AutopilotOptions(hil_port=args.hil_port, can_port=args.can_port,
                             reconnect_timeout_s=args.reconnect_timeout, quiet=args.quiet,
-                            busy_poll_s=args.busy_poll_us * 1e-6)
+                            busy_poll_s=args.busy_poll_us * 1e-6,
+                            state_file=None if args.no_state_file
+                            else (args.state_file or persist.default_path(args.hil_port)))
     detector = FaultDetector(af, DetectorConfig.from_params(params.as_dict()))
     # Commands stay inside what the motor bus carries (the DBC's range of EscCommand.u_rad_s2).
     u_wire_max = MotorBusCodec().signal_range(EscCommand, "u_rad_s2")[1]

@@ -20,6 +20,7 @@ retrying and resumes when the plant comes back.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 import selectors
@@ -28,13 +29,15 @@ import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import can
 import numpy as np
 
+from autopilot import persist
 from autopilot.core import FlightCore
 from evtol.frames import plant_to_design
-from evtol.messages import N_ROTORS, STEP_S, STEP_US, EscElectricalReport, EscTelemetry, FlightEvent
+from evtol.messages import N_ROTORS, STEP_S, STEP_US, EscElectricalReport, EscTelemetry, FlightEvent, Severity
 from evtol.wire import hil
 from evtol.wire.busy_poll import DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
 from evtol.wire.busy_poll import BusyPoll
@@ -42,6 +45,11 @@ from evtol.wire.can_tcp import DEFAULT_PORT as CAN_PORT
 from evtol.wire.can_tcp import TcpCanBus
 from evtol.wire.hil import mavlink
 from evtol.wire.motor_bus import EscCommand, EscElectrical, EscStatus, MotorBusCodec, StepTracker
+
+#: After a link loss, the next connection attempt waits this long, s; doubled (up to RECONNECT_MAX_S) while
+#: connections fail within a second of being made (a full CAN hub, a plant that closes at once).
+RECONNECT_MIN_S = 0.05
+RECONNECT_MAX_S = 0.5
 
 
 class LinkState(enum.Enum):
@@ -77,6 +85,8 @@ class AutopilotOptions:
     gcs_poll_every: int = 5
     #: Busy-poll budget before blocking on the plant's links, s (0: always block; evtol.wire.busy_poll).
     busy_poll_s: float = DEFAULT_BUSY_POLL_S
+    #: Where the home is kept for a restart in flight (``autopilot.persist``); None: not kept.
+    state_file: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -122,6 +132,12 @@ class Autopilot:
         self._last_poll_wall = 0.0
         self._gcs_clock = 0.0
         self._gcs_sim_ref = 0.0
+        self._connect_after = 0.0  # monotonic time of the next connection attempt (back-off)
+        self._backoff_s = RECONNECT_MIN_S
+        self._connected_at = 0.0
+        self._attempts = 0  # connection attempts since the link was lost
+        self._home_written: tuple[object, float] | None = None  # (home, simulated time) last recorded
+        self._resume_checked = False
 
     def link_status(self) -> LinkStatus:
         """The plant link's state, the loop load and the latest ESC electricals (for the ground station)."""
@@ -133,6 +149,7 @@ class Autopilot:
 
     # ---- links ---------------------------------------------------------------------------------
     def _connect(self) -> bool:
+        self._attempts += 1
         try:
             self.hil = hil.connect(self.opts.host, self.opts.hil_port, 1, hil.AUTOPILOT_COMPID)
         except OSError:
@@ -148,15 +165,35 @@ class Autopilot:
         self._odom.clear()
         self._status.clear()
         self._elec.clear()
+        if self.link_state is LinkState.FAILSAFE and self._lost_since is not None:
+            self._emit(FlightEvent(self.now_s, "link", Severity.NOTICE,
+                                   f"plant link back after {time.monotonic() - self._lost_since:.2f} s "
+                                   f"({self._attempts} attempts)"))
         self.link_state = LinkState.CONNECTED
         self._lost_since = None
+        self._attempts = 0
+        self._connected_at = time.monotonic()
+        self._resume_checked = False
         self.log("connected to the plant")
         return True
 
+    def _emit(self, ev: FlightEvent) -> None:
+        self.log(ev.text)
+        if self.on_event is not None:
+            self.on_event(ev)
+
     def _lose(self, why: str) -> None:
+        now = time.monotonic()
         if self.link_state is LinkState.CONNECTED:
             self.counters.link_losses += 1
             self.log(f"plant link lost ({why}): FAILSAFE, retrying")
+            for ev in self.core.link_lost(f"plant link lost ({why})"):
+                self._emit(ev)
+        # Back off before the next attempt, longer while connections die at once (never a busy loop:
+        # the ground-station endpoint is polled while waiting).
+        quick = now - self._connected_at < 1.0
+        self._backoff_s = min(2 * self._backoff_s, RECONNECT_MAX_S) if quick else RECONNECT_MIN_S
+        self._connect_after = now + self._backoff_s
         self.link_state = LinkState.FAILSAFE if self.counters.connects else LinkState.CONNECTING
         if self.hil is not None:
             self.counters.hil_bad_data += self.hil.stats.bad_data
@@ -246,9 +283,12 @@ class Autopilot:
 
     def _restart(self) -> None:
         """The plant's clock went back: a new simulation. Start the flight core afresh."""
-        self.log("plant time went back: a new simulation; resetting the flight core")
+        self._emit(FlightEvent(self.now_s, "link", Severity.WARNING,
+                               f"simulation restarted (plant time went back from {self.now_s:.3f} s): "
+                               f"flight software reset"))
         self.counters.restarts += 1
         self.core.reset()
+        self._resume_checked = True  # a new simulation: no home from the old one
         self.counters.last_step = -1
         self._gcs_sim_ref = 0.0
 
@@ -290,6 +330,33 @@ class Autopilot:
         self.counters.last_step = k
         self.load_fraction = 0.99 * self.load_fraction + 0.01 * (time.perf_counter() - t0) / STEP_S
 
+    def _resume_home(self, t_s: float) -> None:
+        """Before a fresh flight core's first step: the home recorded by the process before this one, if
+        it describes this simulation (``autopilot.persist``), so that an air start keeps the reference."""
+        self._resume_checked = True
+        if self.opts.state_file is None or not self.core.fresh:
+            return
+        rec = persist.read(self.opts.state_file)
+        if rec is not None and rec.applies(t_s, time.time()):
+            self.core.resume_home = rec.home
+            self.log(f"home record of this flight found (written at t={rec.sim_t_s:.3f} s): keeping it")
+
+    def _keep_home(self) -> None:
+        """Record the commander's home when it changes and every persist.REFRESH_S of simulated time."""
+        home = self.core.commander.home
+        if home is None:
+            return
+        last = self._home_written
+        if last is not None and last[0] == home and self.now_s - last[1] < persist.REFRESH_S:
+            return
+        try:
+            persist.write(self.opts.state_file, persist.HomeRecord(home, float(self.now_s), time.time()))
+        except (OSError, ValueError) as exc:
+            self.log(f"cannot record the home in {self.opts.state_file}: {exc}; not kept across a restart")
+            self.opts = dataclasses.replace(self.opts, state_file=None)
+            return
+        self._home_written = (home, self.now_s)
+
     def _poll_gcs(self) -> None:
         """Poll the ground-station endpoint on a monotonic clock that follows simulated time while the
         plant steps and wall time while it does not (no plant, a paused or lost link), so heartbeats
@@ -313,6 +380,11 @@ class Autopilot:
         last_hb = -1.0
         while time.monotonic() - wall0 < max_wall_s:
             if self.hil is None:
+                if time.monotonic() < self._connect_after:
+                    if self.on_poll is not None:
+                        self._poll_gcs()
+                    time.sleep(0.01)
+                    continue
                 if not self._connect():
                     if self._lost_since is None:
                         self._lost_since = time.monotonic()
@@ -334,7 +406,11 @@ class Autopilot:
                         self._poll_gcs()
                 else:
                     try:
+                        if not self._resume_checked:
+                            self._resume_home(ready[0] * STEP_S)
                         self._control(*ready)
+                        if self.opts.state_file is not None:
+                            self._keep_home()
                     except (hil.LinkClosedError, can.CanError):
                         raise
                     except Exception as exc:  # a bug in a core must not take the vehicle down
@@ -347,8 +423,7 @@ class Autopilot:
                     if self.on_poll is not None and self.counters.steps % self.opts.gcs_poll_every == 0:
                         self._poll_gcs()
                     if self.now_s - last_hb >= 1.0:
-                        self.hil.send(mavlink.MAVLink_heartbeat_message(
-                            mavlink.MAV_TYPE_HEXAROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, mavlink.MAV_STATE_ACTIVE, 3))
+                        self.hil.send(hil.heartbeat_message())
                         last_hb = self.now_s
             except (hil.LinkClosedError, can.CanError) as exc:
                 self._lose(str(exc))

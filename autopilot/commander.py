@@ -290,6 +290,37 @@ class Commander:
         self._reset_pending = True
         return CommandResult(True, "hover hold")
 
+    def link_lost(self, now_s: float, reason: str) -> CommanderOutput:
+        """The shell lost the plant link (no measurement will come until it is back): act on it now, not
+        link_timeout_s later (no update runs while the link is down).
+
+        In flight: FAILSAFE (the last good command is what the plant holds; LAND once measurements
+        return for link_recover_s, as for any measurement loss). Armed on the ground: disarmed. The
+        event says ``reason``. Returns the commander's output as it stands now (u: the held command in
+        FAILSAFE, else None), with the events.
+        """
+        self._time(now_s)
+        self._x = None
+        self._valid_since = None
+        self._prev_valid = False
+        self._reset_pending = False
+        if self._phase in (Phase.TAKEOFF, Phase.HOVER_HOLD, Phase.LAND):
+            self.counters.link_losses += 1
+            self._enter(Phase.FAILSAFE, now_s, f"failsafe: {reason}; landing when it is back", Severity.CRITICAL)
+        elif self._phase in (Phase.ARMED_IDLE, Phase.SPOOLUP):
+            self._disarm(now_s, f"{reason} on the ground: disarmed")
+        else:
+            self._event(now_s, reason, Severity.CRITICAL if self._phase is Phase.FAILSAFE else Severity.WARNING)
+        events = tuple(self._events)
+        self._events.clear()
+        flying = self._flying
+        return CommanderOutput(
+            u=self._last_good_u.copy() if self._phase is Phase.FAILSAFE else None, hold=None, reset_controller=False,
+            phase=self._phase, flight_mode=self._flight_mode, landed_state=self.landed_state(), armed=self.armed,
+            system_status=self.system_status(), failure=self._status,
+            profile_up_m=self._pos if flying else math.nan, profile_vz_m_s=self._vel if flying else math.nan,
+            target_up_m=self._target if (flying and self._target is not None) else math.nan, events=events)
+
     # ---- the step -------------------------------------------------------------------------------
     def update(
         self, now_s: float, x: np.ndarray | None, status: FailureStatus = HEALTHY, u_prev: np.ndarray | None = None
@@ -466,11 +497,11 @@ class Commander:
         self._landed_phase = _LANDED.get(phase)
         self._flying = phase in (Phase.TAKEOFF, Phase.HOVER_HOLD, Phase.LAND, Phase.FAILSAFE)
 
-    def _enter(self, phase: Phase, now_s: float, event: str) -> None:
+    def _enter(self, phase: Phase, now_s: float, event: str, severity: Severity = Severity.INFO) -> None:
         self.phase = phase
         self._phase_since = now_s
         self._land_since = None
-        self._event(now_s, event)
+        self._event(now_s, event, severity)
 
     def _disarm(self, now_s: float, event: str) -> None:
         self._enter(Phase.DISARMED, now_s, event)

@@ -43,10 +43,10 @@ from numba import njit, types
 
 from autopilot.battery import UNKNOWN, BatteryConfig, BatteryLevel, BatteryMonitor, BatteryStatus
 from autopilot.commander import Commander, CommanderConfig, CommanderOutput, Phase
-from autopilot.control import Controller, ControlOutput
+from autopilot.control import Controller, ControlOutput, HoldPoint
 from autopilot.scheduler import InputLimits
 from evtol.airframe import Airframe
-from evtol.frames import X_ROTOR
+from evtol.frames import X_DZ, X_ROTOR
 from evtol.messages import HEALTHY, N_ROTORS, EscElectricalReport, EscTelemetry, FailureStatus, FlightEvent, Severity
 
 
@@ -172,6 +172,9 @@ class FlightCore:
         self._command_max = np.full(N_ROTORS, float(command_max_rad_s2))
         self._wire_limited = math.isfinite(command_max_rad_s2)
         self._hover_speed = airframe.hover_speed_rad_s
+        #: The home to keep if the first state is an air start (an autopilot restarted in flight: the shell
+        #: restores the home it recorded, ``autopilot.persist``); None: an air start has no home.
+        self.resume_home: HoldPoint | None = None
         self._start()
 
     def _start(self) -> None:
@@ -180,6 +183,11 @@ class FlightCore:
         self._first = True
         self.t_s = 0.0
         self.last: StepOutput | None = None
+
+    @property
+    def fresh(self) -> bool:
+        """True until the first step of this simulation (the air-start decision is still to come)."""
+        return self._first
 
     # ---- configuration ------------------------------------------------------------------------------
     @property
@@ -202,6 +210,17 @@ class FlightCore:
         self.battery.reset()
         self._start()
 
+    def link_lost(self, reason: str) -> tuple[FlightEvent, ...]:
+        """The shell lost the plant link: the commander acts on it at once (FAILSAFE in flight, a disarm on
+        the ground, ``Commander.link_lost``) and ``last`` shows it to the ground station. Returns the
+        events (for STATUSTEXT). Time does not advance (no step)."""
+        co = self.commander.link_lost(self.t_s, reason)
+        if self.last is not None:
+            fields = dict(vars(self.last))
+            fields.update(commander=co, events=co.events)
+            self.last = _step_output(**fields)
+        return co.events
+
     # ---- the step -----------------------------------------------------------------------------------
     def step(self, t_s: float, x: np.ndarray | None, esc: EscTelemetry | None,
              electrical: EscElectricalReport | None = None) -> StepOutput:
@@ -216,10 +235,17 @@ class FlightCore:
         cmd = self.commander
         if self._first:
             self._first = False
+            home, self.resume_home = self.resume_home, None  # one air start only: a new simulation has none
             if x is not None and not cmd.armed and float(np.mean(x[X_ROTOR])) > 0.7 * self._hover_speed:
                 # The first state looks like steady flight (the paper's air start): armed, hover hold there.
-                if cmd.start_in_air(t_s, x).accepted:
+                if cmd.start_in_air(t_s, x, None if home is None else home.up_m).accepted:
                     counters.air_starts += 1
+                    if home is not None:
+                        cmd.home = home
+                        events = [*(events or ()), FlightEvent(
+                            t_s, "core", Severity.WARNING,
+                            f"restarted in flight: home kept from the last record, "
+                            f"{float(x[X_DZ]) - home.up_m:.2f} m above it")]
         if electrical is not None:
             bat = self.battery
             before = bat.status.level

@@ -29,6 +29,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import dataclasses
 import json
 import math
 import sys
@@ -125,9 +126,13 @@ class PlantProcess:
     def wait_for_autopilot(self, timeout_s: float) -> bool:
         """Accept the autopilot's HIL connection and its CAN connection (bounded wait)."""
         deadline = time.monotonic() + timeout_s
+        refused = self.server.stats.handshake_timeouts
         while self.link is None and time.monotonic() < deadline:
             self.link = self.server.accept(0.05, hil.PLANT_SYSID, hil.PLANT_COMPID)
             self.hub.poll(0.0)
+        if self.server.stats.handshake_timeouts > refused:
+            self.log(f"closed {self.server.stats.handshake_timeouts - refused} HIL connection(s) that sent no "
+                     f"autopilot HEARTBEAT within {self.server.handshake_timeout_s:g} s")
         if self.link is None:
             return False
         while self.hub.n_clients < 1 and time.monotonic() < deadline:
@@ -370,7 +375,8 @@ class PlantProcess:
             "commands_duplicate": c.commands_duplicate, "commands_out_of_order": c.commands_out_of_order,
             "frames_rejected": c.frames_rejected + self.codec.stats.rejected, "deadline_misses": c.deadline_misses,
             "hil_bad_data": c.hil_bad_data + (self.link.stats.bad_data if self.link else 0),
-            "autopilot_disconnects": c.autopilot_disconnects, "resends": c.resends, "injections": c.injections,
+            "autopilot_disconnects": c.autopilot_disconnects, "hil_server": dataclasses.asdict(self.server.stats),
+            "resends": c.resends, "injections": c.injections,
             "injection_log": c.injection_log,
             "busy_poll": {"budget_us": round(self.busy_poll.budget_s * 1e6), "hits": self.busy_poll.stats.hits,
                           "misses": self.busy_poll.stats.misses, "blocked": self.busy_poll.stats.blocked},

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +42,8 @@ class Stack:
     api_port: int = 0
     api_bind_port: int = 0
     procs: list[subprocess.Popen] = field(default_factory=list)
+    #: The stack's own directory (the autopilot's home record); removed with the stack.
+    state_dir: Path = field(default_factory=lambda: Path(tempfile.mkdtemp(prefix="evtol-stack-")))
 
     def start(self, module: str, *args: str, log: Path | None = None) -> subprocess.Popen:
         return self.spawn([sys.executable, "-m", module, *args], log=log)
@@ -63,6 +67,8 @@ class Stack:
         if gcs:
             extra = ["--gcs-port", str(self.gcs_port), "--gcs-bind-port", str(self.gcs_bind_port),
                      "--api-port", str(self.api_port), "--api-bind-port", str(self.api_bind_port)]
+        if "--state-file" not in args and "--no-state-file" not in args:
+            extra = [*extra, "--state-file", str(self.state_dir / "autopilot-home.json")]
         return self.start("autopilot", "--hil-port", str(self.hil_port), "--can-port", str(self.can_port),
                           *extra, *args, log=log)
 
@@ -91,6 +97,7 @@ def stack():
         yield st
     finally:
         st.stop_all()
+        shutil.rmtree(st.state_dir, ignore_errors=True)
 
 
 def wait(p: subprocess.Popen, timeout_s: float) -> int:

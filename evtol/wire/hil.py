@@ -13,6 +13,12 @@ Autopilot -> plant:
 ``MavStream`` wraps one TCP socket with pymavlink's parser: non-blocking reads, every message parsed
 by pymavlink (robust parsing: bad CRC or garbage is counted as bad data and dropped), sequence gaps
 counted. Encoding and parsing are pymavlink's; only the socket handling is ours.
+
+The handshake: a client (``connect``) sends a HEARTBEAT as soon as it is connected; the server
+(``MavServer.accept``) takes as its peer the first connection whose HEARTBEAT comes from the expected
+(system, component) within ``HANDSHAKE_TIMEOUT_S``. Up to ``MAX_CANDIDATES`` connections are
+handshaken at once; an idle, stale or foreign one is closed at its timeout (counted in
+``ServerStats``), so a queued connection can never take the autopilot's place.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import math
 import os
 import selectors
 import socket
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,6 +40,10 @@ HIL_PORT = 4560
 PLANT_SYSID = 1
 PLANT_COMPID = mavlink.MAV_COMP_ID_USER1  # the simulator, distinct from the autopilot (component 1)
 AUTOPILOT_COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1
+#: A connection must present its HEARTBEAT within this long, s, or it is closed.
+HANDSHAKE_TIMEOUT_S = 1.0
+#: Connections handshaken at the same time; more are closed at once (counted).
+MAX_CANDIDATES = 8
 SEA_LEVEL_HPA = 1013.25
 _NAN_COV = [math.nan] + [0.0] * 20
 
@@ -77,6 +88,7 @@ class MavStream:
         self._sel = selectors.DefaultSelector()
         self._sel.register(sock, selectors.EVENT_READ)
         self.closed = False
+        self._held: list = []  # messages read during the handshake, returned by the next poll
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -112,6 +124,9 @@ class MavStream:
 
     def poll(self, timeout_s: float = 0.0) -> list:
         """Messages received within timeout_s (0: only what is already there). Raises LinkClosedError."""
+        if self._held:
+            held, self._held = self._held, []
+            return held
         if self.closed:
             raise LinkClosedError("link closed")
         if timeout_s > 0 and not self._sel.select(timeout_s):
@@ -172,40 +187,145 @@ class MavStream:
                 pass
 
 
+def heartbeat_message(mav_type: int = mavlink.MAV_TYPE_HEXAROTOR, autopilot: int = mavlink.MAV_AUTOPILOT_PX4,
+                      state: int = mavlink.MAV_STATE_ACTIVE):
+    """The HEARTBEAT a HIL peer sends on connecting (the handshake) and at 1 Hz."""
+    return mavlink.MAVLink_heartbeat_message(mav_type, autopilot, 0, 0, state, 3)
+
+
 def connect(host: str, port: int, src_system: int, src_component: int, timeout_s: float = 1.0) -> MavStream:
-    """Connect a TCP client stream (raises OSError if nobody listens)."""
+    """Connect a TCP client stream and send the handshake HEARTBEAT (raises OSError if nobody listens)."""
     require_loopback(host)
     sock = socket.create_connection((host, port), timeout=timeout_s)
-    return MavStream(sock, src_system, src_component)
+    stream = MavStream(sock, src_system, src_component)
+    try:
+        stream.send(heartbeat_message())
+    except LinkClosedError as exc:
+        raise ConnectionError(f"HIL handshake not sent: {exc}") from None
+    return stream
+
+
+@dataclass
+class ServerStats:
+    """Counters of a MavServer's handshakes."""
+
+    connections: int = 0  # TCP connections accepted
+    peers: int = 0  # connections that presented the expected HEARTBEAT and became the peer
+    handshake_timeouts: int = 0  # idle, silent or foreign connections closed at HANDSHAKE_TIMEOUT_S
+    closed_early: int = 0  # connections that closed before their handshake
+    over_limit: int = 0  # connections closed at once because MAX_CANDIDATES were being handshaken
 
 
 class MavServer:
-    """A TCP listener that accepts one peer at a time (the plant's side of the HIL link)."""
+    """A TCP listener that takes one peer at a time: the first connection whose HEARTBEAT comes from the
+    expected (system, component) within ``handshake_timeout_s`` (the plant's side of the HIL link)."""
 
-    def __init__(self, host: str = "127.0.0.1", port: int = HIL_PORT) -> None:
+    def __init__(self, host: str = "127.0.0.1", port: int = HIL_PORT, *,
+                 handshake_timeout_s: float = HANDSHAKE_TIMEOUT_S, max_candidates: int = MAX_CANDIDATES) -> None:
         require_loopback(host)
+        if not (handshake_timeout_s > 0 and math.isfinite(handshake_timeout_s)):
+            raise ValueError(f"handshake_timeout_s must be a finite number > 0, got {handshake_timeout_s!r}")
+        if not (isinstance(max_candidates, int) and max_candidates >= 1):
+            raise ValueError(f"max_candidates must be an int >= 1, got {max_candidates!r}")
+        self.handshake_timeout_s = float(handshake_timeout_s)
+        self.max_candidates = max_candidates
+        self.stats = ServerStats()
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.sock.bind((host, port))
-        self.sock.listen(1)
+        self.sock.listen(max_candidates)
         self.sock.setblocking(False)
         self._sel = selectors.DefaultSelector()
         self._sel.register(self.sock, selectors.EVENT_READ)
+        self._candidates: dict[int, tuple[MavStream, float]] = {}  # fd -> (stream, handshake deadline)
 
     @property
     def port(self) -> int:
         return self.sock.getsockname()[1]
 
-    def accept(self, timeout_s: float, src_system: int, src_component: int) -> MavStream | None:
-        if not self._sel.select(timeout_s):
-            return None
+    @property
+    def n_candidates(self) -> int:
+        """Connections accepted and not yet handshaken."""
+        return len(self._candidates)
+
+    def accept(self, timeout_s: float, src_system: int, src_component: int,
+               expect: tuple[int, int] = (1, AUTOPILOT_COMPID)) -> MavStream | None:
+        """The new peer, or None if none has handshaken within timeout_s (candidates stay for the next call).
+
+        ``expect`` (system, component): whose HEARTBEAT makes a connection the peer. Messages that
+        arrived with the HEARTBEAT are returned by the peer's first ``poll``. The other candidates are
+        closed when a peer is chosen (the link has one peer).
+        """
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        while True:
+            now = time.monotonic()
+            wait = max(0.0, deadline - now)
+            if self._candidates:
+                wait = min(wait, max(0.0, min(d for _, d in self._candidates.values()) - now))
+            for key, _ in self._sel.select(wait):
+                if key.fileobj is self.sock:
+                    self._accept_candidates(src_system, src_component)
+                else:
+                    peer = self._handshake(key.fd, expect)
+                    if peer is not None:
+                        return peer
+            self._expire(time.monotonic())
+            if time.monotonic() >= deadline:
+                return None
+
+    def _accept_candidates(self, src_system: int, src_component: int) -> None:
+        while True:
+            try:
+                conn, _ = self.sock.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            self.stats.connections += 1
+            if len(self._candidates) >= self.max_candidates:
+                self.stats.over_limit += 1
+                conn.close()
+                continue
+            stream = MavStream(conn, src_system, src_component)
+            self._candidates[stream.fileno()] = (stream, time.monotonic() + self.handshake_timeout_s)
+            self._sel.register(stream.sock, selectors.EVENT_READ)
+
+    def _drop_candidate(self, fd: int) -> MavStream:
+        stream, _ = self._candidates.pop(fd)
         try:
-            conn, _ = self.sock.accept()
-        except BlockingIOError:
+            self._sel.unregister(stream.sock)
+        except (KeyError, ValueError):
+            pass
+        return stream
+
+    def _handshake(self, fd: int, expect: tuple[int, int]) -> MavStream | None:
+        if fd not in self._candidates:
             return None
-        return MavStream(conn, src_system, src_component)
+        stream, _ = self._candidates[fd]
+        try:
+            msgs = stream.poll(0.0)
+        except LinkClosedError:
+            self._drop_candidate(fd).close()
+            self.stats.closed_early += 1
+            return None
+        for i, m in enumerate(msgs):
+            if m.get_type() == "HEARTBEAT" and (m.get_srcSystem(), m.get_srcComponent()) == expect:
+                self._drop_candidate(fd)
+                stream._held = msgs[i + 1:]
+                for other in list(self._candidates):
+                    self._drop_candidate(other).close()
+                self.stats.peers += 1
+                return stream
+        return None
+
+    def _expire(self, now: float) -> None:
+        for fd in [fd for fd, (_, d) in self._candidates.items() if d <= now]:
+            self._drop_candidate(fd).close()
+            self.stats.handshake_timeouts += 1
 
     def close(self) -> None:
+        for fd in list(self._candidates):
+            self._drop_candidate(fd).close()
         self._sel.close()
         self.sock.close()
 
