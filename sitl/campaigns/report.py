@@ -115,18 +115,21 @@ def figure_outcome_map(rows: list[dict], path: Path) -> None:
 
     ctls = _controllers(rows)
     levels = power_levels(rows)
-    fig, axes = plt.subplots(2, len(ctls), figsize=(4.2 * len(ctls), 6.4), squeeze=False)
+    fig, axes = plt.subplots(2, len(ctls), figsize=(4.2 * len(ctls), 6.8), squeeze=False, layout="constrained")
     for j, c in enumerate(ctls):
         surv = cell_table(rows, c, lambda rs: np.mean([r["outcome"] in ("recovered", "yaw-spin", "survived")
                                                        for r in rs]))
         rec = cell_table(rows, c, lambda rs: np.mean([r["outcome"] == "recovered" for r in rs]))
         common = cell_table(rows, c, lambda rs: OUTCOMES.index(Counter(r["outcome"] for r in rs).most_common(1)[0][0]))
-        letters = np.vectorize(lambda v: "" if not np.isfinite(v) else LETTER[OUTCOMES[int(v)]])(common)
-        _heat(axes[0, j], surv, levels, f"{c}: share survived (letter: commonest outcome)", "", "RdYlGn", 0, 1,
+        letters = np.full(surv.shape, "", dtype=object)
+        for i, k in zip(*np.nonzero(np.isfinite(common)), strict=True):
+            letters[i, k] = f"{LETTER[OUTCOMES[int(common[i, k])]]}\n{surv[i, k]:.2f}"
+        _heat(axes[0, j], surv, levels, f"{c}: share survived", "", "RdYlGn", 0, 1,
               letters)
         im = _heat(axes[1, j], rec, levels, f"{c}: share recovered", "{:.2f}", "RdYlGn", 0, 1)
     fig.colorbar(im, ax=axes, shrink=0.6, label="share of the cell's runs")
-    fig.suptitle("R recovered, Y yaw-spin (saved, yaw given up), S survived, L lost, F failed", fontsize=9)
+    fig.suptitle("share of each cell's runs that survived (top; letter: the commonest outcome, R recovered, "
+                 "Y yaw-spin, S survived, L lost, F failed) and that recovered (bottom)", fontsize=9)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -138,7 +141,7 @@ def figure_heat(rows: list[dict], key: str, label: str, fmt: str, path: Path) ->
     levels = power_levels(rows)
     tables = [cell_table(rows, c, lambda rs: _finite_max(rs, key)) for c in ctls]
     vmax = np.nanmax([np.nanmax(t) if np.isfinite(t).any() else 0 for t in tables]) or 1.0
-    fig, axes = plt.subplots(1, len(ctls), figsize=(4.2 * len(ctls), 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(ctls), figsize=(4.2 * len(ctls), 3.8), squeeze=False, layout="constrained")
     for j, (c, t) in enumerate(zip(ctls, tables, strict=True)):
         im = _heat(axes[0, j], t, levels, f"{c}: worst {label}", fmt, "viridis", 0, vmax)
     fig.colorbar(im, ax=axes, shrink=0.8, label=label)
@@ -174,6 +177,8 @@ def figure_controllers(pairs: dict, ctls: list[str], path: Path) -> None:
         if key == "altitude_loss_m":
             ax.set_xscale("symlog", linthresh=0.01)
             ax.set_yscale("symlog", linthresh=0.01)
+            ax.set_xlim(left=0)
+            ax.set_ylim(bottom=0)
     fig.suptitle(f"the same cases, each controller against {base}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -208,19 +213,25 @@ def envelope(rows: list[dict], ok) -> dict[tuple, dict[int, float | None]]:
 
 
 def figure_envelope(env: dict, path: Path, title: str) -> None:
+    """The envelope as a map: one row per level (controller, gust, mismatch, ...), one column per motor, the least
+    remaining power in each cell ('-' where not even the highest power tested holds)."""
     plt = _plt()
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for level, motors in env.items():
-        ms = sorted(motors)
-        ys = [motors[m] if motors[m] is not None else np.nan for m in ms]
-        ax.plot(ms, ys, "o-", label=", ".join(x for x in level if x not in ("none", "at 0 s, ramp 0 s")))
-    ax.set_xlabel("failed motor (1 FR, 2 FL, 3 MR, 4 ML, 5 RR, 6 RL)")
-    ax.set_ylabel("least remaining power fraction")
-    ax.set_ylim(-0.05, 1.05)
+    levels = list(env)
+    varying = [i for i in range(len(levels[0])) if i == 0 or len({lv[i] for lv in levels}) > 1]
+    data = np.array([[np.nan if env[lv].get(m) is None else env[lv][m] for m in range(1, 7)] for lv in levels])
+    text = np.array([["-" if m in env[lv] and env[lv][m] is None else ("" if m not in env[lv] else f"{env[lv][m]:g}")
+                      for m in range(1, 7)] for lv in levels], dtype=object)
+    fig, ax = plt.subplots(figsize=(7.5, 1.2 + 0.32 * len(levels)), layout="constrained")
+    im = ax.imshow(data, aspect="auto", cmap="RdYlGn_r", vmin=0, vmax=1)
+    ax.set_xticks(range(6), [f"{m} {n}" for m, n in zip(range(1, 7), ("FR", "FL", "MR", "ML", "RR", "RL"),
+                                                       strict=True)])
+    ax.set_yticks(range(len(levels)), [", ".join(lv[i] for i in varying) for lv in levels], fontsize=7)
+    for r in range(len(levels)):
+        for c in range(6):
+            ax.text(c, r, text[r, c], ha="center", va="center", fontsize=7)
+    ax.set_xlabel("failed motor")
     ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=6, loc="best")
-    fig.tight_layout()
+    fig.colorbar(im, ax=ax, label="least remaining power fraction")
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -316,13 +327,15 @@ def write_report(results: Path, out: Path, n_worst: int = 10) -> Path:
                  "envelope_recovered.png")):
             env = envelope(rows, ok)
             figure_envelope(env, out / fname, f"least remaining power with every run {title}")
-            body = [[*level, *[_fmt(env_m.get(m), 2) if m in env_m else "" for m in range(1, 7)]]
+            names = ["controller", "gust", "mismatch", "second failure", "failure timing"]
+            shown = [i for i in range(len(names)) if i == 0 or len({level[i] for level in env}) > 1]
+            body = [[*[level[i] for i in shown], *[_fmt(env_m.get(m), 2) if m in env_m else "" for m in range(1, 7)]]
                     for level, env_m in env.items()]
             md += [f"## Survivable envelope: {title}", "",
                    f"The least remaining power fraction each motor can be cut to with every run at that power and "
                    f"above {title} ('-': not even the highest power tested), per controller, gust and mismatch.", "",
-                   _md_table(["controller", "gust", "mismatch", "second failure", "failure timing",
-                              *[f"motor {m}" for m in range(1, 7)]], body), "", f"![envelope]({fname})", ""]
+                   _md_table([*[names[i] for i in shown], *[f"motor {m}" for m in range(1, 7)]], body), "",
+                   f"![envelope]({fname})", ""]
     af = load_airframe()
     body = []
     for r in worst_rows(rows, n_worst):
