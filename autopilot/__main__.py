@@ -43,6 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap = Parser(prog="python -m autopilot", description="The autopilot process (see the module docstring).")
     ap.add_argument("--hil-port", type=int, default=hil.HIL_PORT, help="plant HIL TCP port (default 4560)")
     ap.add_argument("--can-port", type=int, default=CAN_PORT, help="plant CAN hub port (default 4561)")
+    ap.add_argument("--can-token-file", type=Path, default=None, metavar="PATH",
+                    help="the plant's CAN commander token file (default: the per-user runtime file named after "
+                         "the CAN port, evtol.wire.can_tcp.default_token_path)")
     ap.add_argument("--preset", default="paper", help=f"controller tuning: {', '.join(preset_names())}")
     ap.add_argument("--controller", default="ampc", help=CONTROLLER_HELP)
     ap.add_argument("--airframe", default=None, help="the autopilot's own airframe TOML (default: the paper's)")
@@ -88,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         raise CliError(str(exc)) from None
     opts = AutopilotOptions(hil_port=args.hil_port, can_port=args.can_port,
                             reconnect_timeout_s=args.reconnect_timeout, quiet=args.quiet,
-                            busy_poll_s=args.busy_poll_us * 1e-6,
+                            busy_poll_s=args.busy_poll_us * 1e-6, can_token_file=args.can_token_file,
                             state_file=None if args.no_state_file
                             else (args.state_file or persist.default_path(args.hil_port)))
     detector = FaultDetector(af, DetectorConfig.from_params(params.as_dict()))

@@ -42,9 +42,9 @@ from evtol.wire import hil
 from evtol.wire.busy_poll import DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
 from evtol.wire.busy_poll import BusyPoll
 from evtol.wire.can_tcp import DEFAULT_PORT as CAN_PORT
-from evtol.wire.can_tcp import TcpCanBus
+from evtol.wire.can_tcp import TcpCanBus, TokenFileError, default_token_path, read_token_file
 from evtol.wire.hil import mavlink
-from evtol.wire.motor_bus import EscCommand, EscElectrical, EscStatus, MotorBusCodec, StepTracker
+from evtol.wire.motor_bus import EscCommand, EscElectrical, EscStatus, MotorBusCodec, StatusFill, StepTracker
 
 #: After a link loss, the next connection attempt waits this long, s; doubled (up to RECONNECT_MAX_S) while
 #: connections fail within a second of being made (a full CAN hub, a plant that closes at once).
@@ -66,7 +66,9 @@ class AutopilotCounters:
     connects: int = 0
     link_losses: int = 0
     can_frames_rejected: int = 0
-    status_lost: int = 0
+    status_lost: int = 0  # ESC statuses lost on the bus (the step's MARK came without them): previous one used
+    status_late: int = 0  # statuses for a step already controlled (delayed on the bus)
+    status_unfillable: int = 0  # a step with a lost status of an ESC that never reported: waited for a resend
     status_duplicate: int = 0
     hil_bad_data: int = 0
     last_step: int = -1
@@ -85,6 +87,8 @@ class AutopilotOptions:
     gcs_poll_every: int = 5
     #: Busy-poll budget before blocking on the plant's links, s (0: always block; evtol.wire.busy_poll).
     busy_poll_s: float = DEFAULT_BUSY_POLL_S
+    #: The plant's CAN commander token file (None: evtol.wire.can_tcp.default_token_path(can_port)).
+    can_token_file: Path | None = None
     #: Where the home is kept for a restart in flight (``autopilot.persist``); None: not kept.
     state_file: Path | None = None
 
@@ -155,7 +159,7 @@ class Autopilot:
         except OSError:
             return False
         try:
-            self.can = TcpCanBus(f"{self.opts.host}:{self.opts.can_port}")
+            self.can = self._open_can()
         except can.CanError:
             self.hil.close()
             self.hil = None
@@ -243,6 +247,32 @@ class Autopilot:
         sel = self._sel[1 if self._odom else 0]
         self.busy_poll.wait(lambda: sel.select(0.0), sel.select, timeout_s)
 
+    #: (the bus it belongs to, each ESC's newest status): a stand-in for a status lost on the bus
+    _can_fill: tuple[TcpCanBus, StatusFill] | None = None
+    _can_note: str | None = None  # the last CAN refusal logged (each distinct one once)
+    _can_report_s = 0.0  # simulated time of the last CAN loss report
+
+    def _open_can(self) -> TcpCanBus:
+        """The motor-bus connection, authenticated as the commander with the plant's token (read afresh
+        on every connection: a new plant run has a new one). Without a readable token file the AUTH is
+        empty: an open hub (a test's) accepts it, the plant's refuses it, and the reason is logged once."""
+        path = self.opts.can_token_file or default_token_path(self.opts.can_port)
+        problem = None
+        try:
+            token = read_token_file(path)
+        except TokenFileError as exc:
+            token, problem = b"", str(exc)
+        try:
+            bus = TcpCanBus(f"{self.opts.host}:{self.opts.can_port}", token=token)
+        except can.CanInitializationError as exc:
+            note = f"CAN motor bus: {exc}" + (f" ({problem})" if problem else "")
+            if note != self._can_note:
+                self._can_note = note
+                self.log(note)
+            raise
+        self._can_note = None
+        return bus
+
     def _ingest(self) -> None:
         assert self.hil is not None and self.can is not None
         for m in self.hil.poll(0.0):
@@ -253,6 +283,9 @@ class Autopilot:
                 cb = self._relay.pop(m.command, None)
                 if cb is not None:
                     cb(int(m.result))
+        if self._can_fill is None or self._can_fill[0] is not self.can:
+            self._can_fill = (self.can, StatusFill())
+        fill = self._can_fill[1]
         for f in self.can.recv_batch(0.0):
             d = self.codec.decode(f)
             if d is None:
@@ -262,18 +295,42 @@ class Autopilot:
                 ev = self.tracker.observe(d.esc, d.step)
                 if ev.name == "DUPLICATE":
                     self.counters.status_duplicate += 1
+                elif ev.name == "OUT_OF_ORDER":
+                    self.counters.status_late += 1
+                fill.observe(d)
                 self._status.setdefault(d.step, {})[d.esc] = d
             elif isinstance(d, EscElectrical):
                 self.electrical[d.esc] = d
                 self._elec.setdefault(d.step, {})[d.esc] = d
 
     def _ready_step(self) -> tuple[int, object, dict[int, EscStatus]] | None:
-        """The newest step with its ODOMETRY and all six statuses; older entries are dropped."""
-        ready = [k for k in self._odom if len(self._status.get(k, ())) == 6]
+        """The newest step with its ODOMETRY and all six statuses; older entries are dropped.
+
+        A step whose end-of-step MARK came (the plant sent all it will send of it) with statuses missing
+        had them lost on the bus: each missing ESC's previous status stands in (``status_lost``), so a
+        lost frame neither stalls the loop nor looks like a failed motor (the detector sees a speed one
+        step old, and power paired as usual). An ESC that never reported cannot be filled: the step
+        waits for the plant's resend (``status_unfillable``)."""
+        mark = self.can.mark if self.can is not None else None
+        ready = [k for k in self._odom if len(self._status.get(k, ())) == 6 or (mark is not None and k <= mark)]
         if not ready:
             return None
         k = max(ready)
-        odom, statuses = self._odom[k], self._status[k]
+        odom, statuses = self._odom[k], self._status.get(k, {})
+        if len(statuses) < N_ROTORS:
+            fill = self._can_fill[1] if self._can_fill is not None else StatusFill()
+            done = fill.fill(statuses)
+            if done is None:
+                self.counters.status_unfillable += 1
+                return None
+            statuses, missing = done
+            self.counters.status_lost += len(missing)
+            if self.counters.status_lost == len(missing) or self.now_s - self._can_report_s >= 10.0:
+                self._can_report_s = self.now_s
+                c = self.counters
+                self.log(f"CAN: {c.status_lost} ESC status(es) lost so far (each ESC's previous report used), "
+                         f"{c.status_late} late, {c.status_duplicate} duplicate; step {k} lacked ESC(s) "
+                         f"{list(missing)}")
         self.counters.stale_steps_skipped += sum(1 for j in self._odom if self.counters.last_step < j < k)
         for j in [j for j in self._odom if j <= k]:
             del self._odom[j]

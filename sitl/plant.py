@@ -7,7 +7,12 @@ Links (loopback only):
   read it); receives MAV_CMD_INJECT_FAILURE (relayed by the autopilot) and answers COMMAND_ACK.
   CAN motor bus, hub on 127.0.0.1:4561 (python-can interface ``evtol_tcp``): six ESC nodes receive
   ESCi_Command (u, step) and send ESCi_Status (speed, power, flags, step) every step and
-  ESCi_Electrical every 100 steps. Frames are defined in evtol/wire/motor_bus.dbc.
+  ESCi_Electrical every 100 steps. Frames are defined in evtol/wire/motor_bus.dbc. Only the autopilot
+  commands the ESCs: the plant writes a fresh commander token per run to a file only its user can read
+  (``--can-token-file``, default evtol.wire.can_tcp.default_token_path(port)); the autopilot presents it,
+  every other client is read-only (its frames counted and refused). ``--can-loss/--can-dup/--can-delay``
+  lose, duplicate and delay that fraction of frames both ways (seeded, ``--can-seed``); a lost command
+  leaves the ESC on its previous one, as a real ESC holds its last command.
 
 Timing (as PX4 SITL): lockstep by default — sensors for step k go out, the plant waits for the six
 command frames of step k, then steps 1 ms. ``--speed-factor F`` paces simulated time at F x wall
@@ -34,7 +39,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -46,9 +51,10 @@ from evtol.wire import hil
 from evtol.wire.busy_poll import PLANT_DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
 from evtol.wire.busy_poll import BusyPoll
 from evtol.wire.can_tcp import DEFAULT_PORT as CAN_PORT
-from evtol.wire.can_tcp import TcpCanHub
+from evtol.wire.can_tcp import TcpCanHub, default_token_path, new_token, remove_token_file, write_token_file
 from evtol.wire.hil import mavlink
-from evtol.wire.motor_bus import EscCommand, EscElectrical, EscStatus, MotorBusCodec, StepTracker
+from evtol.wire.motor_bus import COMMAND_ID_BASE, EscCommand, EscElectrical, EscStatus, MotorBusCodec, StepTracker
+from evtol.wire.motor_bus.impairment import DOWN, UP, BusImpairment, Fate, FateDrawer, ImpairmentCounts
 from sitl.battery import run_summary
 from sitl.esc import FailureError, MotorFailure
 from sitl.plant_core import NonlinearPlant, PlantConfig
@@ -56,6 +62,8 @@ from sitl.scenario import ScenarioError, load_scenario
 
 HEARTBEAT_EVERY = 1000
 RESEND_AFTER_S = 0.5
+#: A command for up to this many steps ahead is kept for its step; one further ahead is refused (counted).
+MAX_EARLY_STEPS = 10
 
 
 @dataclass
@@ -66,6 +74,8 @@ class PlantCounters:
     commands_lost: int = 0
     commands_duplicate: int = 0
     commands_out_of_order: int = 0
+    commands_refused_future: int = 0  # for a step more than MAX_EARLY_STEPS ahead: counted, not stored
+    commands_held: int = 0  # an ESC kept its previous command: its frame for the step was lost or delayed
     frames_rejected: int = 0
     deadline_misses: int = 0
     hil_bad_data: int = 0
@@ -90,6 +100,10 @@ class PlantOptions:
     quiet: bool = False
     #: Busy-poll budget before blocking on the command frames, s (0: always block; evtol.wire.busy_poll).
     busy_poll_s: float = DEFAULT_BUSY_POLL_S
+    #: The commander token's file (None: evtol.wire.can_tcp.default_token_path(can_port)).
+    can_token_file: Path | None = None
+    #: Loss, duplication and delay of motor-bus frames (default: none).
+    can_impairment: BusImpairment = field(default_factory=BusImpairment)
 
 
 class PlantProcess:
@@ -106,8 +120,28 @@ class PlantProcess:
         self.busy_poll = BusyPoll(opts.busy_poll_s if as_fast_as_possible else 0.0)
         self.tracker = StepTracker()
         self.counters = PlantCounters()
-        self.hub = TcpCanHub(opts.host, opts.can_port)
+        self._can_token = new_token()
+        self.hub = TcpCanHub(opts.host, opts.can_port, commander_token=self._can_token,
+                             command_ids=[COMMAND_ID_BASE + i for i in range(1, N_ROTORS + 1)], on_event=self.log)
         self.bus = self.hub.local_bus()
+        self.token_path = opts.can_token_file or default_token_path(self.hub.address[1])
+        try:
+            write_token_file(self.token_path, self._can_token)
+        except BaseException:
+            self.hub.close()
+            raise
+        self.log(f"CAN commander token in {self.token_path} (mode 0600); other CAN clients are read-only")
+        imp = opts.can_impairment
+        self._drawer = FateDrawer(imp) if imp.active else None
+        self.can_down = ImpairmentCounts()  # ESC statuses / electricals to the autopilot
+        self.can_up = ImpairmentCounts()  # commands from the autopilot
+        self._delay_down: list[tuple[int, object]] = []  # (release step, frame)
+        self._delay_up: list[tuple[int, object]] = []
+        self._up_fates: dict[int, tuple[list[int], list[int]]] = {}  # step -> (fate, delay) per ESC
+        self._pub = (-1, 0)  # (step, attempt) of the last publish
+        if imp.active:
+            self.log(f"CAN impairment: loss {imp.loss:g}, duplicate {imp.duplicate:g}, delay {imp.delay:g} "
+                     f"(1..{imp.max_delay_steps} steps), seed {imp.seed}, both directions")
         self.server = hil.MavServer(opts.host, opts.hil_port)
         self.link: hil.MavStream | None = None
         self._u_last = np.full(6, self.af.hover_input_rad_s2)
@@ -135,9 +169,9 @@ class PlantProcess:
                      f"autopilot HEARTBEAT within {self.server.handshake_timeout_s:g} s")
         if self.link is None:
             return False
-        while self.hub.n_clients < 1 and time.monotonic() < deadline:
+        while not self.hub.commander_connected and time.monotonic() < deadline:
             self.hub.poll(0.02)
-        if self.hub.n_clients < 1:
+        if not self.hub.commander_connected:
             return False
         self.log("autopilot connected")
         return True
@@ -248,9 +282,12 @@ class PlantProcess:
             for i, (v, a, c) in enumerate(zip(el.voltage_V.tolist(), el.current_A.tolist(), el.temperature_C.tolist(),
                                               strict=True), 1):
                 frames.append(enc(EscElectrical(i, v, a, c, k)))
+        if self._drawer is not None:
+            frames = self._impair_down(k, frames)
         # ESC statuses first, HIL last: the autopilot waits on its HIL socket, so it wakes once per step
-        # with the whole step already in (see autopilot.app.Autopilot._wait).
-        self.bus.send_batch(frames)
+        # with the whole step already in (see autopilot.app.Autopilot._wait). The MARK after them tells
+        # the autopilot that every status of step k that was not lost is in.
+        self.bus.send_batch(frames, mark=k)
         if self.link is not None:
             try:
                 self.link.send(*msgs)
@@ -265,6 +302,10 @@ class PlantProcess:
         """
         k = self.plant.k
         got: dict[int, float] = self._pending.pop(k, {})
+        if self._delay_up:
+            due = [f for r, f in self._delay_up if r <= k]
+            self._delay_up = [(r, f) for r, f in self._delay_up if r > k]
+            self._sort_commands(due, k, got, impaired=False)
         resend_at = time.perf_counter() + RESEND_AFTER_S
         while len(got) < 6:
             if self.link is None:
@@ -282,29 +323,84 @@ class PlantProcess:
         u = np.array([got[i] for i in range(1, 7)])
         return u
 
-    def _sort_commands(self, frames: list, k: int, got: dict[int, float]) -> None:
-        """Decode and count command frames: step k's go into ``got`` (ESC -> u, 0 if disarmed), later
-        steps' are kept for their own step, older ones are counted late; anything else is rejected."""
+    def _impair_down(self, k: int, frames: list) -> list:
+        """The frames of step k's publish after loss, duplication and delay (delayed ones of earlier steps
+        that are due come first). A step published again gets fresh draws (attempt + 1)."""
+        attempt = self._pub[1] + 1 if self._pub[0] == k else 0
+        self._pub = (k, attempt)
+        fate, delay = self._drawer.draw(DOWN, k, attempt, len(frames))
+        self.can_down.add(fate)
+        out = []
+        if self._delay_down:
+            out = [f for r, f in self._delay_down if r <= k]
+            self._delay_down = [(r, f) for r, f in self._delay_down if r > k]
+        for f, fa, d in zip(frames, fate.tolist(), delay.tolist(), strict=True):
+            if fa == Fate.DELIVERED:
+                out.append(f)
+            elif fa == Fate.DUPLICATED:
+                out += (f, f)
+            elif fa == Fate.DELAYED:
+                self._delay_down.append((k + d, f))
+        return out
+
+    def _up_fate(self, step: int, esc: int) -> tuple[int, int]:
+        """(fate, delay) of ESC ``esc``'s command for ``step`` (the same for every copy of it)."""
+        fates = self._up_fates.get(step)
+        if fates is None:
+            fate, delay = self._drawer.draw(UP, step, 0, N_ROTORS)
+            self.can_up.add(fate)
+            fates = self._up_fates[step] = (fate.tolist(), delay.tolist())
+            if len(self._up_fates) > 64:  # keep the recent steps only
+                for s in sorted(self._up_fates)[:-32]:
+                    del self._up_fates[s]
+        return fates[0][esc - 1], fates[1][esc - 1]
+
+    def _sort_commands(self, frames: list, k: int, got: dict[int, float], impaired: bool = True) -> None:
+        """Decode and count command frames: step k's go into ``got`` (ESC -> u, 0 if disarmed), steps up to
+        MAX_EARLY_STEPS ahead are kept for their own step, further ones are refused, older ones are counted
+        late; anything else is rejected. With impairment (and ``impaired``), each ESC's command meets its
+        fate first: a lost or delayed one leaves the ESC on its previous command for its step."""
         for f in frames:
             d = self.codec.decode(f)
             if not isinstance(d, EscCommand):
                 if d is None:
                     self.counters.frames_rejected += 1
                 continue
-            ev = self.tracker.observe(d.esc, d.step)
-            self.counters.commands_received += 1
-            if ev.name == "DUPLICATE":
-                self.counters.commands_duplicate += 1
-            elif ev.name == "OUT_OF_ORDER":
-                self.counters.commands_out_of_order += 1
-            u = d.u_rad_s2 if d.armed else 0.0
-            if d.step == k % (1 << 32):
-                if d.esc not in got:
-                    got[d.esc] = u
-            elif (d.step - k) % (1 << 32) < (1 << 31):  # early: keep for its own step
-                self._pending.setdefault(k + (d.step - k) % (1 << 32), {})[d.esc] = u
+            copies = 1
+            if impaired and self._drawer is not None:
+                full = k + ((d.step - k + (1 << 31)) % (1 << 32) - (1 << 31))
+                fate, delay = self._up_fate(full, d.esc) if full >= 0 else (Fate.DELIVERED, 0)
+                if fate in (Fate.LOST, Fate.DELAYED):
+                    if fate == Fate.DELAYED:
+                        self._delay_up.append((k + delay, f))
+                    if full == k and d.esc not in got:
+                        got[d.esc] = float(self._u_last[d.esc - 1])
+                        self.counters.commands_held += 1
+                    continue
+                copies = 2 if fate == Fate.DUPLICATED else 1
+            for _ in range(copies):
+                self._sort_command(d, k, got)
+
+    def _sort_command(self, d: EscCommand, k: int, got: dict[int, float]) -> None:
+        """One command frame that reached ESC ``d.esc``: counted, then used, kept or counted late."""
+        ev = self.tracker.observe(d.esc, d.step)
+        self.counters.commands_received += 1
+        if ev.name == "DUPLICATE":
+            self.counters.commands_duplicate += 1
+        elif ev.name == "OUT_OF_ORDER":
+            self.counters.commands_out_of_order += 1
+        u = d.u_rad_s2 if d.armed else 0.0
+        if d.step == k % (1 << 32):
+            if d.esc not in got:
+                got[d.esc] = u
+        elif (d.step - k) % (1 << 32) < (1 << 31):  # early: keep for its own step, if near
+            ahead = (d.step - k) % (1 << 32)
+            if ahead <= MAX_EARLY_STEPS:
+                self._pending.setdefault(k + ahead, {})[d.esc] = u
             else:
-                self.counters.commands_late += 1
+                self.counters.commands_refused_future += 1
+        else:
+            self.counters.commands_late += 1
 
     def record(self, t_s: float, x: np.ndarray, u: np.ndarray) -> None:
         """Log the step just taken: its start time and state x (18,), the command u (6,), the true
@@ -380,6 +476,7 @@ class PlantProcess:
             "injection_log": c.injection_log,
             "busy_poll": {"budget_us": round(self.busy_poll.budget_s * 1e6), "hits": self.busy_poll.stats.hits,
                           "misses": self.busy_poll.stats.misses, "blocked": self.busy_poll.stats.blocked},
+            "can": self.can_summary(),
         }
         if c.jitter_us:
             j = np.abs(np.asarray(c.jitter_us))
@@ -415,6 +512,19 @@ class PlantProcess:
             m[k] = None
         return m
 
+    def can_summary(self) -> dict:
+        """The motor bus's counters: who was refused, what the impairment did (the token's path, never it)."""
+        imp = self.opts.can_impairment
+        c = self.counters
+        return {
+            "token_file": str(self.token_path), "commander": self.hub.commander_peer,
+            "hub": asdict(self.hub.stats),
+            "commands_refused_future": c.commands_refused_future, "commands_held": c.commands_held,
+            "impairment": {"loss": imp.loss, "duplicate": imp.duplicate, "delay": imp.delay,
+                           "max_delay_steps": imp.max_delay_steps, "seed": imp.seed,
+                           "down": asdict(self.can_down), "up": asdict(self.can_up)},
+        }
+
     case_name: str = "custom"
 
     def close(self) -> None:
@@ -422,6 +532,7 @@ class PlantProcess:
             self.link.close()
         self.server.close()
         self.hub.close()
+        remove_token_file(self.token_path, self._can_token)
 
 
 def _speed_factor(text: str) -> float:
@@ -459,6 +570,15 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-lockstep", action="store_true", help="free-run at 1 kHz of wall clock")
     ap.add_argument("--hil-port", type=int, default=hil.HIL_PORT)
     ap.add_argument("--can-port", type=int, default=CAN_PORT)
+    ap.add_argument("--can-token-file", type=Path, default=None, metavar="PATH",
+                    help="where the CAN commander token is written, mode 0600 (default: a per-user runtime "
+                         "file named after the CAN port, see evtol.wire.can_tcp.token)")
+    ap.add_argument("--can-loss", type=fraction, default=0.0, metavar="F", help="fraction of CAN frames lost")
+    ap.add_argument("--can-dup", type=fraction, default=0.0, metavar="F", help="fraction of CAN frames duplicated")
+    ap.add_argument("--can-delay", type=fraction, default=0.0, metavar="F",
+                    help="fraction of CAN frames delayed by 1..--can-delay-steps steps")
+    ap.add_argument("--can-delay-steps", type=int, default=3, metavar="N", help="longest CAN delay, steps (3)")
+    ap.add_argument("--can-seed", type=int, default=0, help="seed of the CAN loss/duplication/delay draws")
     ap.add_argument("--seed", type=int, default=0, help="seed of the plant's noise generator")
     ap.add_argument("--esc-speed-noise", type=float, default=0.0, help="ESC speed noise 1-sigma, rad/s")
     ap.add_argument("--esc-power-noise", type=float, default=0.0, help="ESC power noise 1-sigma, W")
@@ -507,11 +627,16 @@ def main(argv: list[str] | None = None) -> int:
         raise CliError(str(exc)) from None
     if duration is not None and not (math.isfinite(duration) and duration > 0):
         raise CliError("--duration must be > 0")
+    try:
+        impairment = BusImpairment(args.can_loss, args.can_dup, args.can_delay, args.can_delay_steps, args.can_seed)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     opts = PlantOptions(
         hil_port=args.hil_port, can_port=args.can_port, lockstep=not args.no_lockstep,
         speed_factor=args.speed_factor if not (args.no_lockstep and math.isinf(args.speed_factor)) else 1.0,
         duration_s=math.inf if duration is None else duration, connect_timeout_s=args.connect_timeout,
         metrics_json=args.metrics_json, record=args.record, quiet=args.quiet, busy_poll_s=args.busy_poll_us * 1e-6,
+        can_token_file=args.can_token_file, can_impairment=impairment,
     )
     try:
         proc = PlantProcess(NonlinearPlant(cfg), opts)

@@ -15,7 +15,7 @@ import numpy as np
 from evtol.airframe import load_airframe
 from evtol.dynamics import hover_state
 from evtol.wire import hil
-from evtol.wire.can_tcp import TcpCanHub
+from evtol.wire.can_tcp import TcpCanHub, default_token_path
 from evtol.wire.hil import mavlink
 from evtol.wire.motor_bus import EscCommand, EscStatus, MotorBusCodec
 from tests.procs import stack, wait
@@ -47,7 +47,10 @@ def test_plant_counts_garbage_from_the_autopilot_side_and_keeps_stepping(tmp_pat
             except OSError:
                 time.sleep(0.1)
         assert link is not None
-        bus = can.Bus(interface="evtol_tcp", channel=f"127.0.0.1:{st.can_port}")
+        # This scripted autopilot commands the ESCs, so it presents the plant's commander token, as
+        # python -m autopilot does (without it the plant's hub keeps a client read-only).
+        bus = can.Bus(interface="evtol_tcp", channel=f"127.0.0.1:{st.can_port}",
+                      token_file=default_token_path(st.can_port))
         try:
             done = set()
             end = time.monotonic() + 60

@@ -168,7 +168,9 @@ def test_losing_the_plant_puts_the_autopilot_in_failsafe_and_it_reconnects(tmp_p
 
 def test_bad_input_on_both_links_is_counted_and_dropped(tmp_path):
     """A rogue CAN node floods the bus with unknown ids, wrong lengths and stale step counters, and
-    the plant's HIL stream to the autopilot is preceded by garbage; both processes keep stepping."""
+    the plant's HIL stream to the autopilot is preceded by garbage; both processes keep stepping. The
+    rogue has no commander token: the plant's hub counts and refuses every one of its frames (before
+    the commander token, the plant decoded them and counted 200 rejected and >= 100 stale commands)."""
     import can
 
     from evtol.wire.motor_bus import EscCommand, MotorBusCodec
@@ -205,8 +207,11 @@ def test_bad_input_on_both_links_is_counted_and_dropped(tmp_path):
     m = json.loads(metrics_path.read_text())
     link = m["link"]
     assert link["steps"] == 1000
-    assert link["frames_rejected"] >= 200
-    assert link["commands_out_of_order"] + link["commands_late"] + link["commands_duplicate"] >= 100
+    hub = link["can"]["hub"]
+    assert hub["frames_refused_reader"] == 600  # every rogue frame: 200 unknown ids, 400 with ESC command ids
+    assert hub["commands_refused_reader"] == 400
+    # the autopilot's six per step (six more for a step the plant published again), nothing of the rogue's
+    assert 6000 <= link["commands_received"] <= 6000 + 6 * link["resends"]
     assert m["recovered"]
     assert math.isfinite(m["rmse"]["sum"])
 

@@ -21,12 +21,18 @@ Modules (every public name is re-exported here; import from ``evtol.wire.can_tcp
   Sends are non-blocking; a participant whose unsent backlog exceeds ``max_backlog_bytes`` is
   dropped and counted, never waited for.
 - ``client``: ``TcpCanBus``, the python-can interface ``evtol_tcp``.
+- ``token``: the commander token of a guarded hub: its default file per CAN port, written 0600 by the
+  plant, read by the autopilot (``TcpCanBus(token_file=...)``). Everyone else is read-only.
 """
 
 from evtol.wire.can_tcp.channel import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, parse_channel
 from evtol.wire.can_tcp.client import ClientStats, TcpCanBus
 from evtol.wire.can_tcp.hub import HubLocalBus, HubStats, TcpCanHub
 from evtol.wire.can_tcp.record import (
+    CONTROL_AUTH,
+    CONTROL_MAGIC,
+    CONTROL_MARK,
+    CONTROL_ROLE,
     F_BRS,
     F_ERROR,
     F_ESI,
@@ -39,17 +45,33 @@ from evtol.wire.can_tcp.record import (
     MAGIC,
     MAX_RECORD_SIZE,
     MESSAGE_ARGS,
+    ControlRecord,
     MalformedRecordError,
     check_header,
     new_message,
+    pack_control,
+    pack_mark,
     pack_record,
     pack_records,
+    parse_control,
     parse_record,
     parse_records,
     unpack_record,
 )
+from evtol.wire.can_tcp.token import (
+    TokenFileError,
+    default_token_path,
+    new_token,
+    read_token_file,
+    remove_token_file,
+    write_token_file,
+)
 
 __all__ = [
+    "CONTROL_AUTH",
+    "CONTROL_MAGIC",
+    "CONTROL_MARK",
+    "CONTROL_ROLE",
     "DEFAULT_CHANNEL",
     "DEFAULT_HOST",
     "DEFAULT_PORT",
@@ -66,17 +88,27 @@ __all__ = [
     "MAX_RECORD_SIZE",
     "MESSAGE_ARGS",
     "ClientStats",
+    "ControlRecord",
     "HubLocalBus",
     "HubStats",
     "MalformedRecordError",
+    "TokenFileError",
     "TcpCanBus",
     "TcpCanHub",
     "check_header",
+    "default_token_path",
     "new_message",
+    "new_token",
+    "pack_control",
+    "pack_mark",
     "pack_record",
     "pack_records",
     "parse_channel",
+    "parse_control",
     "parse_record",
     "parse_records",
+    "read_token_file",
+    "remove_token_file",
     "unpack_record",
+    "write_token_file",
 ]

@@ -7,6 +7,16 @@ Registered under python-can's ``can.interface`` entry point as ``evtol_tcp`` (py
 
 A malformed record from the hub (``evtol.wire.can_tcp.record``) or a lost connection raises
 ``can.CanOperationError``; later calls raise it again, with the reason in ``bus.error``.
+
+Without a token a client is read-only on a guarded hub (the plant's): it receives every frame, and
+what it sends is counted and dropped by the hub. The commanding node (the autopilot) passes
+``token=`` (bytes) or ``token_file=`` (the plant's token file, ``evtol.wire.can_tcp.token``)::
+
+    bus = can.Bus(interface="evtol_tcp", channel="127.0.0.1:4561",
+                  token_file="/run/user/1000/evtol-sitl/can-4561.token")
+
+and the constructor waits for the hub's answer (``can.CanInitializationError`` if it refuses).
+``bus.mark`` is the newest end-of-step MARK the hub sent (authenticated clients only).
 """
 
 from __future__ import annotations
@@ -23,13 +33,22 @@ import can
 
 from evtol.wire.can_tcp.channel import _RECV_CHUNK, DEFAULT_CHANNEL, parse_channel
 from evtol.wire.can_tcp.record import (
+    CONTROL_AUTH,
+    CONTROL_MARK,
+    CONTROL_ROLE,
     HEADER_SIZE,
+    REASON_TEXT,
+    ROLE_COMMANDER,
     MalformedRecordError,
+    is_control,
+    pack_control,
     pack_record,
     pack_records,
+    parse_control,
     parse_record,
     parse_records,
 )
+from evtol.wire.can_tcp.token import TokenFileError, read_token_file
 
 
 @dataclass
@@ -39,6 +58,7 @@ class ClientStats:
     frames_sent: int = 0
     frames_received: int = 0
     send_timeouts: int = 0
+    marks_received: int = 0
 
 
 class TcpCanBus(can.BusABC):
@@ -54,6 +74,12 @@ class TcpCanBus(can.BusABC):
     sent; a frame written in part is completed on the next send). recv(timeout) as python-can.
     A lost connection raises can.CanOperationError from send and recv (never hangs: EOF wakes recv).
     Thread use: one receiving thread and any number of sending threads (sends are serialised).
+
+    token (bytes, 0..64) or token_file (path of the plant's token file): authenticate as the bus's
+    commanding node; the constructor waits up to connect_timeout_s for the hub's answer and raises
+    can.CanInitializationError if it refuses (the reason, never the token, in the message). An
+    empty token is refused by a guarded hub and accepted by an open one. ``commander`` says whether
+    this client may send; ``mark`` is the newest end-of-step MARK received (None before any).
     """
 
     _can_protocol = can.CanProtocol.CAN_FD
@@ -64,12 +90,26 @@ class TcpCanBus(can.BusABC):
         can_filters: Any = None,
         *,
         connect_timeout_s: float = 2.0,
+        token: bytes | None = None,
+        token_file: Any = None,
         **kwargs: Any,
     ) -> None:
         try:
             host, port = parse_channel(channel)
         except ValueError as exc:
             raise can.CanInitializationError(str(exc)) from None
+        if token is not None and token_file is not None:
+            raise can.CanInitializationError("give token or token_file, not both")
+        if token_file is not None:
+            try:
+                token = read_token_file(token_file)
+            except TokenFileError as exc:
+                raise can.CanInitializationError(str(exc)) from None
+        if token is not None and not (isinstance(token, bytes | bytearray) and len(token) <= 64):
+            raise can.CanInitializationError("token must be at most 64 bytes")
+        self.commander = False
+        self.mark: int | None = None
+        self._early: list[can.Message] = []  # frames that came before the hub's answer to AUTH
         if port == 0:
             raise can.CanInitializationError("channel needs the hub's port, e.g. 127.0.0.1:4561")
         self.channel_info = f"evtol_tcp {host}:{port}"
@@ -89,40 +129,115 @@ class TcpCanBus(can.BusABC):
         self._out = bytearray()
         self._send_lock = threading.Lock()
         self._error: str | None = None
+        self._role: tuple[int, int] | None = None  # the hub's answer to AUTH: (granted, reason)
         try:
             super().__init__(channel=f"{host}:{port}", can_filters=can_filters, **kwargs)
+            if token is not None:
+                self._authenticate(bytes(token), float(connect_timeout_s))
         except Exception:
             self._close_socket()
             self._sel.close()
             raise
 
-    # ---- receive --------------------------------------------------------------------------------
-    def _pop_record(self) -> can.Message | None:
-        buf = self._in
-        if len(buf) < HEADER_SIZE:
-            return None
+    def _authenticate(self, token: bytes, timeout_s: float) -> None:
+        """Send AUTH and wait for the hub's ROLE answer (frames before it are kept for recv)."""
         try:
-            size, msg = parse_record(buf, 0, self._channel)
+            self._write(pack_control(CONTROL_AUTH, token), 0, timeout_s)
+            deadline = time.monotonic() + timeout_s
+            while self._role is None:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise can.CanInitializationError(f"the evtol_tcp hub at {self._channel} did not answer AUTH "
+                                                     f"within {timeout_s:g} s")
+                self._early += self._pop_all()
+                if self._role is None:
+                    if self._sel.select(remaining):
+                        self._fill()
+        except can.CanOperationError as exc:
+            raise can.CanInitializationError(f"evtol_tcp hub at {self._channel}: {exc}") from None
+        granted, reason = self._role
+        if granted != ROLE_COMMANDER:
+            self._close_socket()
+            raise can.CanInitializationError(f"the evtol_tcp hub at {self._channel} refused this client as "
+                                             f"commander: {REASON_TEXT.get(reason, f'reason {reason}')}")
+        self.commander = True
+
+    def _fill(self) -> None:
+        """One socket read into the input buffer (raises can.CanOperationError on a lost connection)."""
+        sock = self._live_socket()
+        try:
+            data = sock.recv(_RECV_CHUNK)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as exc:
+            self._fail(f"connection to the hub lost: {exc}")
+        if not data:
+            self._fail("the hub closed the connection")
+        self._in += data
+
+    def _take_control(self) -> bool:
+        """A control record at the start of the input buffer: handle and remove it. False if it is not
+        complete yet; fails the bus if it is malformed or not one a hub sends."""
+        try:
+            size, ctl = parse_control(self._in)
         except MalformedRecordError as exc:
             self._fail(f"malformed record from the hub: {exc}")
-        if msg is None:
-            return None
-        del buf[:size]
-        self.stats.frames_received += 1
-        return msg
+        if ctl is None:
+            return False
+        del self._in[:size]
+        if ctl.kind == CONTROL_MARK:
+            self.mark = ctl.mark
+            self.stats.marks_received += 1
+        elif ctl.kind == CONTROL_ROLE:
+            self._role = (ctl.data[0], ctl.data[1])
+        else:
+            self._fail(f"malformed record from the hub: control record kind {ctl.kind}")
+        return True
+
+    # ---- receive --------------------------------------------------------------------------------
+    def _pop_record(self) -> can.Message | None:
+        if self._early:
+            return self._early.pop(0)
+        buf = self._in
+        while True:
+            if len(buf) < HEADER_SIZE:
+                return None
+            try:
+                size, msg = parse_record(buf, 0, self._channel)
+            except MalformedRecordError as exc:
+                if not is_control(buf):
+                    self._fail(f"malformed record from the hub: {exc}")
+                if not self._take_control():
+                    return None
+                continue
+            if msg is None:
+                return None
+            del buf[:size]
+            self.stats.frames_received += 1
+            return msg
 
     def _pop_all(self, fail: bool = True) -> list[can.Message]:
         """Every complete record buffered now, parsed in one pass. A malformed record after good ones
         stays buffered (the good ones are returned); with nothing before it, it fails the bus."""
         buf = self._in
-        if len(buf) < HEADER_SIZE:
-            return []
-        out, used, error = parse_records(buf, self._channel)
-        if used:
-            del buf[:used]
-            self.stats.frames_received += len(out)
-        if error is not None and not out and fail:
-            self._fail(f"malformed record from the hub: {error}")
+        out: list[can.Message] = []
+        if self._early:
+            out, self._early = self._early, []
+        while len(buf) >= HEADER_SIZE:
+            got, used, error = parse_records(buf, self._channel)
+            if used:
+                del buf[:used]
+                self.stats.frames_received += len(got)
+                out += got
+            if error is None:
+                break
+            if is_control(buf):
+                if not self._take_control():
+                    break
+                continue
+            if not out and fail:
+                self._fail(f"malformed record from the hub: {error}")
+            break
         return out
 
     def recv_batch(self, timeout: float | None = None) -> list[can.Message]:

@@ -11,22 +11,54 @@ passes. Sends are non-blocking; a participant whose unsent backlog exceeds
 ``max_backlog_bytes`` is dropped and counted, never waited for. A participant that sends a
 malformed record (``evtol.wire.can_tcp.record``) is counted and dropped: a byte stream cannot be
 resynchronised reliably.
+
+Who may send (``commander_token``): an open hub (no token, the default) relays every participant's
+frames. A guarded hub (the plant's) admits ONE commanding TCP participant, the connection whose first
+record is an AUTH control record carrying the token (``evtol.wire.can_tcp.token``); every other
+connection is read-only: it receives every frame, and whatever it sends is counted
+(``frames_refused_reader``, of them ``commands_refused_reader`` for the ids in ``command_ids``) and
+dropped, never relayed. A wrong token is counted, answered with a refusal and closed. A new commander
+replaces the old one (an autopilot restarted while its old connection lingers). The client limit never
+locks the commander out: ``max_clients`` bounds the readers, the commander has its own slot, and a
+connection that arrives while the reader slots are full waits (receiving nothing) up to
+``auth_timeout_s`` for its AUTH, in one of ``max_pending`` places (a newcomer evicts the oldest).
+``send_local_many(..., mark=k)`` follows the frames with a MARK control record to the authenticated
+clients: the end of step k, so that a client can tell a lost frame from a late one.
 """
 
 from __future__ import annotations
 
 import collections
+import hmac
 import selectors
 import socket
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
 import can
 
 from evtol.wire.can_tcp.channel import _RECV_CHUNK, DEFAULT_HOST, DEFAULT_PORT, _loopback_host
-from evtol.wire.can_tcp.record import pack_record, pack_records, parse_records
+from evtol.wire.can_tcp.record import (
+    CONTROL_AUTH,
+    CONTROL_ROLE,
+    REASON_BAD_TOKEN,
+    REASON_NOT_FIRST,
+    REASON_OK,
+    REASON_OPEN_BUS,
+    REASON_TEXT,
+    ROLE_COMMANDER,
+    ROLE_REFUSED,
+    MalformedRecordError,
+    is_control,
+    pack_control,
+    pack_mark,
+    pack_record,
+    pack_records,
+    parse_control,
+    parse_records,
+)
 
 
 @dataclass
@@ -43,17 +75,37 @@ class HubStats:
     frames_delivered: int = 0  # record copies queued for other participants (TCP and local)
     malformed_records: int = 0  # bad headers, and partial records cut off by a disconnect
     local_queue_drops: int = 0  # oldest local frames dropped because nobody read them
+    # guarded hub (commander_token set): who may send
+    auth_accepted: int = 0  # AUTH records with the right token (or any, on an open hub)
+    auth_refused: int = 0  # AUTH records with a wrong token, or not first: answered and closed
+    commanders_replaced: int = 0  # a commander connection closed because a new one authenticated
+    frames_refused_reader: int = 0  # frames a read-only participant sent: counted, never relayed
+    commands_refused_reader: int = 0  # of those, frames with an id in command_ids (ESC commands)
+    pending_accepted: int = 0  # connections accepted while the reader slots were full (to authenticate)
+    pending_expired: int = 0  # of those, closed for sending no AUTH in time or data instead (in refused)
+    marks_sent: int = 0  # MARK records queued (one per authenticated client and mark)
+
+
+READER = "reader"
+COMMANDER = "commander"
+PENDING = "pending"  # readers are full: may only authenticate, receives nothing
 
 
 class _Client:
-    __slots__ = ("sock", "peer", "inbuf", "outbuf", "writing")
+    __slots__ = ("sock", "peer", "inbuf", "outbuf", "writing", "role", "records", "authed", "since",
+                 "refused")
 
-    def __init__(self, sock: socket.socket, peer: Any) -> None:
+    def __init__(self, sock: socket.socket, peer: Any, role: str, now: float) -> None:
         self.sock = sock
         self.peer = peer
         self.inbuf = bytearray()
         self.outbuf = bytearray()
         self.writing = False
+        self.role = role
+        self.records = 0  # records (data or control) received
+        self.authed = False  # sent an accepted AUTH (gets MARK records)
+        self.since = now  # monotonic time of the accept
+        self.refused = 0  # frames refused from it (read-only)
 
 
 class TcpCanHub:
@@ -65,9 +117,14 @@ class TcpCanHub:
     participant attached later sees only later frames.
 
     Parameters: host must be in 127.0.0.0/8 (ValueError otherwise); max_clients TCP participants
-    (more are accepted and closed at once, counted); max_backlog_bytes of unsent data per client
-    before it is dropped; local_queue_len frames kept for the local endpoint before the oldest is
-    dropped (counted).
+    (more are accepted and closed at once, counted; on a guarded hub: readers, and the commander has
+    a slot of its own); max_backlog_bytes of unsent data per client before it is dropped;
+    local_queue_len frames kept for the local endpoint before the oldest is dropped (counted).
+    commander_token (1..64 bytes, None = open hub): see the module docstring; command_ids: arbitration
+    ids counted as ``commands_refused_reader`` when a reader sends them; auth_timeout_s and
+    max_pending: connections waiting to authenticate while the reader slots are full; on_event(text):
+    called with a one-line description of every role change and refusal (the plant logs it; the
+    token is never in it).
     """
 
     def __init__(
@@ -78,10 +135,26 @@ class TcpCanHub:
         max_clients: int = 16,
         max_backlog_bytes: int = 4 << 20,
         local_queue_len: int = 100_000,
+        commander_token: bytes | None = None,
+        command_ids: Iterable[int] = (),
+        auth_timeout_s: float = 1.0,
+        max_pending: int = 4,
+        on_event: Callable[[str], None] | None = None,
     ) -> None:
         host = _loopback_host(host)
         if not 0 <= port <= 65535:
             raise ValueError(f"port must be in 0..65535, got {port}")
+        if commander_token is not None and not (isinstance(commander_token, bytes) and 1 <= len(commander_token) <= 64):
+            raise ValueError("commander_token must be 1..64 bytes (or None for an open hub)")
+        if not (auth_timeout_s > 0 and max_pending >= 1 and max_clients >= 0):
+            raise ValueError("auth_timeout_s must be > 0, max_pending >= 1, max_clients >= 0")
+        self._token = commander_token
+        self.command_ids = frozenset(int(i) for i in command_ids)
+        self.auth_timeout_s = float(auth_timeout_s)
+        self.max_pending = int(max_pending)
+        self.on_event = on_event
+        self._commander: _Client | None = None
+        self._pending: dict[int, _Client] = {}
         self.max_clients = max_clients
         self.max_backlog_bytes = max_backlog_bytes
         self.local_queue_len = local_queue_len
@@ -96,7 +169,7 @@ class TcpCanHub:
         try:
             self._listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             self._listener.bind((host, port))
-            self._listener.listen(max_clients)
+            self._listener.listen(max_clients + max_pending + 1)
             self._listener.setblocking(False)
             self._sel.register(self._listener, selectors.EVENT_READ, None)
         except OSError:
@@ -121,8 +194,29 @@ class TcpCanHub:
 
     @property
     def n_clients(self) -> int:
-        """Connected TCP participants (accepted by a poll)."""
+        """Connected TCP participants (accepted by a poll; not those still waiting to authenticate)."""
         return len(self._clients)
+
+    @property
+    def guarded(self) -> bool:
+        """True if only the connection with the commander token may send."""
+        return self._token is not None
+
+    @property
+    def commander_connected(self) -> bool:
+        """A guarded hub: the commander is connected. An open hub: any participant is."""
+        return self._commander is not None if self._token is not None else bool(self._clients)
+
+    @property
+    def commander_peer(self) -> str | None:
+        """'host:port' of the commander's connection, or None."""
+        c = self._commander
+        return None if c is None else f"{c.peer[0]}:{c.peer[1]}"
+
+    @property
+    def n_pending(self) -> int:
+        """Connections waiting to authenticate (the reader slots were full when they came)."""
+        return len(self._pending)
 
     @property
     def closed(self) -> bool:
@@ -137,13 +231,15 @@ class TcpCanHub:
             raise can.CanOperationError("hub is closed")
         if self._dirty:
             self._flush_all()
+        if self._pending:
+            self._expire_pending()
         received = 0
         for key, events in self._sel.select(timeout_s):
             if key.data is None:
                 self._accept()
                 continue
             fd = key.data
-            client = self._clients.get(fd)
+            client = self._clients.get(fd) or self._pending.get(fd)
             if client is None:
                 continue
             if events & selectors.EVENT_READ:
@@ -178,18 +274,33 @@ class TcpCanHub:
         """
         self._send_local_blob(pack_record(msg), 1)
 
-    def send_local_many(self, msgs: Iterable[can.Message]) -> None:
-        """Send several frames from the local participant with one write per client."""
-        msgs = msgs if isinstance(msgs, list | tuple) else list(msgs)
-        if msgs:
-            self._send_local_blob(pack_records(msgs), len(msgs))
+    def send_local_many(self, msgs: Iterable[can.Message], mark: int | None = None) -> None:
+        """Send several frames from the local participant with one write per client.
 
-    def _send_local_blob(self, blob: bytes, n_frames: int) -> None:
+        ``mark`` (a step, 0..2**64 - 1): follow them with a MARK control record to every client that
+        authenticated (the end of that step's frames; see the module docstring)."""
+        msgs = msgs if isinstance(msgs, list | tuple) else list(msgs)
+        if msgs or mark is not None:
+            self._send_local_blob(pack_records(msgs) if msgs else b"", len(msgs),
+                                  None if mark is None else pack_mark(mark))
+
+    def send_mark(self, step: int) -> None:
+        """A MARK control record for ``step`` to every authenticated client (no frame)."""
+        self.send_local_many((), mark=step)
+
+    def _send_local_blob(self, blob: bytes, n_frames: int, mark: bytes | None = None) -> None:
         if self._closed:
             raise can.CanOperationError("hub is closed")
         self.stats.frames_sent_local += n_frames
+        marked = blob + mark if mark is not None else blob
         for fd, c in self._clients.items():
-            c.outbuf += blob
+            if mark is not None and c.authed:
+                c.outbuf += marked
+                self.stats.marks_sent += 1
+            elif not n_frames:
+                continue
+            else:
+                c.outbuf += blob
             self.stats.frames_delivered += n_frames
             self._dirty.add(fd)
         self._flush_all()
@@ -226,7 +337,7 @@ class TcpCanHub:
         if self._closed:
             return
         self._closed = True
-        for c in list(self._clients.values()):
+        for c in [*self._clients.values(), *self._pending.values()]:
             self._drop(c, None)
         self._sel.close()
         self._listener.close()
@@ -249,16 +360,93 @@ class TcpCanHub:
                 return
             except OSError:
                 return
-            if len(self._clients) >= self.max_clients:
-                self.stats.clients_refused += 1
-                sock.close()
-                continue
+            readers = len(self._clients) - (self._commander is not None)
+            role = READER
+            if readers >= self.max_clients:
+                if self._token is None:
+                    self.stats.clients_refused += 1
+                    sock.close()
+                    continue
+                role = PENDING  # it may still be the commander: let it authenticate
+                if len(self._pending) >= self.max_pending:
+                    oldest = min(self._pending.values(), key=lambda p: p.since)
+                    self.stats.clients_refused += 1
+                    self.stats.pending_expired += 1
+                    self._drop(oldest, "waited to authenticate; evicted by a newer connection (reader slots full)")
             sock.setblocking(False)
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            c = _Client(sock, peer)
-            self._clients[sock.fileno()] = c
+            c = _Client(sock, peer, role, time.monotonic())
+            if role is PENDING:
+                self._pending[sock.fileno()] = c
+                self.stats.pending_accepted += 1
+            else:
+                self._clients[sock.fileno()] = c
+                self.stats.clients_accepted += 1
             self._sel.register(sock, selectors.EVENT_READ, sock.fileno())
+
+    def _expire_pending(self) -> None:
+        now = time.monotonic()
+        for c in [p for p in self._pending.values() if now - p.since > self.auth_timeout_s]:
+            self.stats.clients_refused += 1
+            self.stats.pending_expired += 1
+            self._drop(c, f"no AUTH within {self.auth_timeout_s:g} s while the reader slots were full")
+
+    def _event(self, text: str) -> None:
+        if self.on_event is not None:
+            self.on_event(text)
+
+    def _control(self, c: _Client, ctl: Any) -> bool:
+        """Handle a control record from ``c``; False if ``c`` was dropped."""
+        if ctl.kind != CONTROL_AUTH:
+            self.stats.malformed_records += 1
+            self.stats.clients_dropped_malformed += 1
+            self._drop(c, f"malformed record: control record kind {ctl.kind} from a client")
+            return False
+        who = f"{c.peer[0]}:{c.peer[1]}"
+        if c.records or c.authed:
+            reason = REASON_NOT_FIRST
+        elif self._token is None:
+            reason = REASON_OPEN_BUS
+        elif hmac.compare_digest(ctl.data, self._token):
+            reason = REASON_OK
+        else:
+            reason = REASON_BAD_TOKEN
+        c.records += 1
+        if reason in (REASON_NOT_FIRST, REASON_BAD_TOKEN):
+            self.stats.auth_refused += 1
+            self._answer(c, ROLE_REFUSED, reason)
+            self._event(f"CAN client {who} refused: {REASON_TEXT[reason]}; closed")
+            self._drop(c, f"AUTH refused: {REASON_TEXT[reason]}")
+            return False
+        self.stats.auth_accepted += 1
+        c.authed = True
+        fd = c.sock.fileno()
+        if c.role is PENDING:
+            del self._pending[fd]
+            self._clients[fd] = c
             self.stats.clients_accepted += 1
+        if self._token is not None:
+            old = self._commander
+            if old is not None and old is not c:
+                self.stats.commanders_replaced += 1
+                self._event(f"CAN commander {old.peer[0]}:{old.peer[1]} replaced by {who}")
+                self._drop(old, "replaced by a new commander connection")
+            c.role = COMMANDER
+            self._commander = c
+            self._event(f"CAN commander connected from {who}")
+        self._answer(c, ROLE_COMMANDER, reason)
+        return True
+
+    def _answer(self, c: _Client, granted: int, reason: int) -> None:
+        rec = pack_control(CONTROL_ROLE, bytes((granted, reason)))
+        if granted == ROLE_REFUSED:  # about to close: try to get it out now
+            try:
+                c.sock.send(bytes(c.outbuf) + rec if not c.outbuf else rec)
+            except OSError:
+                pass
+            return
+        c.outbuf += rec
+        self._dirty.add(c.sock.fileno())
 
     def _read(self, c: _Client) -> int:
         try:
@@ -275,16 +463,54 @@ class TcpCanHub:
             return 0
         buf = c.inbuf
         buf += data
-        msgs, used, error = parse_records(buf, self._channel)  # validates each header once
-        if used:
-            blob = bytes(buf[:used])
-            del buf[:used]
-            self._route(msgs, blob, c)
-        if error is not None:  # the good records before it were delivered; the sender goes
+        n = 0
+        while True:
+            msgs, used, error = parse_records(buf, self._channel)  # validates each header once
+            if used:
+                blob = bytes(buf[:used])
+                del buf[:used]
+                c.records += len(msgs)
+                if c.role is PENDING:  # data instead of AUTH while the reader slots are full
+                    self.stats.clients_refused += 1
+                    self.stats.pending_expired += 1
+                    self._drop(c, "sent frames instead of AUTH while the reader slots were full")
+                    return n
+                if c.role is COMMANDER or self._token is None:
+                    self._route(msgs, blob, c)
+                    n += len(msgs)
+                else:
+                    self._refuse(msgs, c)
+            if error is None:
+                return n
+            if len(buf) >= 2 and is_control(buf):
+                try:
+                    size, ctl = parse_control(buf)
+                except MalformedRecordError as exc:
+                    error = exc
+                else:
+                    if ctl is None:
+                        return n  # the rest of it comes later
+                    del buf[:size]
+                    if not self._control(c, ctl):
+                        return n
+                    continue
+            # the good records before it were delivered; the sender goes
             self.stats.malformed_records += 1
             self.stats.clients_dropped_malformed += 1
             self._drop(c, f"malformed record: {error}")
-        return len(msgs)
+            return n
+
+    def _refuse(self, msgs: list[can.Message], c: _Client) -> None:
+        """Frames from a read-only participant: counted, never relayed."""
+        k = len(msgs)
+        ids = self.command_ids
+        commands = sum(1 for m in msgs if m.arbitration_id in ids and not m.is_extended_id) if ids else 0
+        self.stats.frames_refused_reader += k
+        self.stats.commands_refused_reader += commands
+        if not c.refused:
+            self._event(f"CAN client {c.peer[0]}:{c.peer[1]} is read-only: its frames are refused "
+                        f"(first {k}, {commands} of them ESC commands)")
+        c.refused += k
 
     def _route(self, msgs: list[can.Message], blob: bytes, sender: _Client) -> None:
         """Queue ``blob`` (the records of ``msgs``) for every TCP participant but the sender, and
@@ -338,6 +564,14 @@ class TcpCanHub:
             self.last_drop_reason = f"{c.peer[0]}:{c.peer[1]}: {reason}"
         fd = c.sock.fileno()
         self._clients.pop(fd, None)
+        self._pending.pop(fd, None)
+        if c is self._commander:
+            self._commander = None
+            if reason is not None:
+                self._event(f"CAN commander {c.peer[0]}:{c.peer[1]} gone: {reason}")
+        elif c.refused and reason is not None:
+            self._event(f"CAN read-only client {c.peer[0]}:{c.peer[1]} gone ({reason}); "
+                        f"{c.refused} of its frames refused")
         self._dirty.discard(fd)
         try:
             self._sel.unregister(c.sock)
@@ -368,12 +602,14 @@ class HubLocalBus(can.BusABC):
         except ValueError as exc:
             raise can.CanOperationError(f"cannot send {msg!r}: {exc}") from None
 
-    def send_batch(self, msgs: Iterable[can.Message], timeout: float | None = None) -> None:
-        """Send several frames with one write per client (fast path; same order as ``msgs``)."""
+    def send_batch(self, msgs: Iterable[can.Message], timeout: float | None = None,
+                   mark: int | None = None) -> None:
+        """Send several frames with one write per client (fast path; same order as ``msgs``);
+        ``mark``: then a MARK record for that step to the authenticated clients (``TcpCanHub.send_local_many``)."""
         if self._is_shutdown:
             raise can.CanOperationError("local bus is shut down")
         try:
-            self._hub.send_local_many(msgs)
+            self._hub.send_local_many(msgs, mark)
         except ValueError as exc:
             raise can.CanOperationError(f"cannot send batch: {exc}") from None
 

@@ -15,6 +15,23 @@ Wire record (little-endian), one per CAN frame, ``HEADER`` (16 bytes) then ``len
 A record that breaks any rule above is malformed (``MalformedRecordError``, the message says which
 rule; ``check_header`` is the one statement of the rules).
 
+Control records (hub <-> client only, never a CAN frame, never delivered to python-can): the same
+16-byte header with magic b"\xca\xc1", then ``length`` data bytes::
+
+    offset size  field
+    0      2     magic b"\xca\xc1" (``CONTROL_MAGIC``)
+    2      1     kind: 1 AUTH (client -> hub, data = the commander token, 0..64 bytes, the first record
+                 a client sends), 2 ROLE (hub -> client, the answer to AUTH: data[0] 1 = commander,
+                 0 = refused; data[1] reason code), 3 MARK (hub owner -> authenticated clients, data =
+                 u64 step: every frame the owner sent before it for that step has been sent)
+    3      1     length of the data
+    4      4     reserved, 0
+    8      8     timestamp (f64, s), finite
+    16     n     data
+
+``pack_control(kind, data)`` / ``parse_control(buf, offset)`` write and read them; a control record
+that breaks a rule is malformed as well.
+
 Inputs/outputs: ``pack_record(msg)`` / ``pack_records(msgs)`` -> bytes (ValueError for a frame no
 CAN bus could carry); ``parse_record(buf, offset)`` -> (size, can.Message | None) and
 ``parse_records(buf)`` -> (messages, bytes used, error) read records as they arrive on a stream;
@@ -29,6 +46,7 @@ import math
 import struct
 import time
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import Any, Final
 
 import can
@@ -263,3 +281,81 @@ def parse_records(
                                brs, esi, False))  # fmt: skip
         pos += size
     return out, pos, None
+
+
+# ---- control records (hub <-> client, never CAN frames) ------------------------------------------
+CONTROL_MAGIC: Final = b"\xca\xc1"
+CONTROL_AUTH: Final = 1  # client -> hub: the commander token (data, 0..64 bytes)
+CONTROL_ROLE: Final = 2  # hub -> client: (granted 0/1, reason code)
+CONTROL_MARK: Final = 3  # hub owner -> authenticated clients: u64 step, sent after that step's frames
+ROLE_REFUSED: Final = 0
+ROLE_COMMANDER: Final = 1
+#: ROLE reason codes (data[1]).
+REASON_OK: Final = 0
+REASON_OPEN_BUS: Final = 1  # the hub has no token: every client may send
+REASON_BAD_TOKEN: Final = 2
+REASON_NOT_FIRST: Final = 3  # AUTH after data records
+REASON_TEXT: Final = {REASON_OK: "token accepted", REASON_OPEN_BUS: "open bus (the hub has no commander token)",
+                      REASON_BAD_TOKEN: "wrong or missing commander token",
+                      REASON_NOT_FIRST: "AUTH must be the first record a client sends"}
+MAX_TOKEN_BYTES: Final = 64
+_CONTROL_LENGTHS: Final = {CONTROL_AUTH: range(MAX_TOKEN_BYTES + 1), CONTROL_ROLE: range(2, 3),
+                           CONTROL_MARK: range(8, 9)}
+_U64: Final = struct.Struct("<Q")
+
+
+@dataclass(frozen=True, slots=True)
+class ControlRecord:
+    """A hub <-> client control record: ``kind`` (CONTROL_AUTH / ROLE / MARK) and its data bytes."""
+
+    kind: int
+    data: bytes
+
+    @property
+    def mark(self) -> int:
+        """The step of a MARK record (u64)."""
+        return _U64.unpack(self.data)[0]
+
+
+def pack_control(kind: int, data: bytes = b"", now: float | None = None) -> bytes:
+    """One control record. Raises ValueError for an unknown kind or a length its kind does not allow."""
+    lengths = _CONTROL_LENGTHS.get(kind)
+    if lengths is None:
+        raise ValueError(f"unknown control record kind {kind!r}")
+    if len(data) not in lengths:
+        raise ValueError(f"control record kind {kind}: {len(data)} data bytes not allowed")
+    ts = time.time() if now is None else now
+    return HEADER.pack(CONTROL_MAGIC, kind, len(data), 0, ts) + bytes(data)
+
+
+def pack_mark(step: int, now: float | None = None) -> bytes:
+    """A MARK control record for step ``step`` (0 <= step < 2**64)."""
+    return pack_control(CONTROL_MARK, _U64.pack(step), now)
+
+
+def is_control(buf: bytes | bytearray | memoryview, offset: int = 0) -> bool:
+    """True if the bytes at ``offset`` start with the control magic (at least 2 bytes needed)."""
+    return bytes(buf[offset : offset + 2]) == CONTROL_MAGIC
+
+
+def parse_control(buf: bytes | bytearray | memoryview, offset: int = 0) -> tuple[int, ControlRecord | None]:
+    """(record size, ControlRecord) at ``offset``; None if not complete yet (size is then the header's
+    or, with fewer than HEADER_SIZE bytes, HEADER_SIZE). Raises MalformedRecordError."""
+    if len(buf) - offset < HEADER_SIZE:
+        return HEADER_SIZE, None
+    magic, kind, n, reserved, ts = HEADER.unpack_from(buf, offset)
+    if magic != CONTROL_MAGIC:
+        raise MalformedRecordError(f"bad control magic {bytes(magic).hex()}")
+    lengths = _CONTROL_LENGTHS.get(kind)
+    if lengths is None:
+        raise MalformedRecordError(f"unknown control record kind {kind}")
+    if n not in lengths:
+        raise MalformedRecordError(f"control record kind {kind} with {n} data bytes")
+    if reserved != 0:
+        raise MalformedRecordError("control record reserved field not 0")
+    if not math.isfinite(ts):
+        raise MalformedRecordError("non-finite timestamp")
+    size = HEADER_SIZE + n
+    if len(buf) - offset < size:
+        return size, None
+    return size, ControlRecord(kind, bytes(buf[offset + HEADER_SIZE : offset + size]))

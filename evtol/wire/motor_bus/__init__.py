@@ -13,8 +13,11 @@ Modules (every public name is re-exported here; import from ``evtol.wire.motor_b
 - ``codec``: ``load_database()`` and ``MotorBusCodec``, whose per-frame encoders and decoders are
   compiled from the loaded DBC (``encode(frame) -> can.Message`` raises ValueError outside the DBC
   range; ``decode(msg) -> frame | None`` never raises and counts rejections in ``DecodeStats``).
-- ``steps``: ``StepTracker`` (lost, duplicate and out-of-order steps per ESC, modulo 2**32) and
-  ``StepCollector`` (the lockstep gate: one frame per ESC for the expected step).
+- ``steps``: ``StepTracker`` (lost, duplicate and out-of-order steps per ESC, modulo 2**32),
+  ``StepCollector`` (the lockstep gate: one frame per ESC for the expected step) and ``StatusFill``
+  (each ESC's newest status, to stand in for one lost on the bus).
+- ``impairment``: ``BusImpairment`` (fractions of frames lost, duplicated, delayed) and ``FateDrawer``
+  (the seeded, counter-based draws the plant applies to the bus in both directions).
 """
 
 from evtol.messages import N_ROTORS as N_ESC
@@ -29,7 +32,8 @@ from evtol.wire.motor_bus.codec import (
     load_database,
 )
 from evtol.wire.motor_bus.frames import STEP_MODULUS, EscCommand, EscElectrical, EscFrame, EscStatus
-from evtol.wire.motor_bus.steps import StepCollector, StepCounts, StepEvent, StepTracker
+from evtol.wire.motor_bus.impairment import BusImpairment, Fate, FateDrawer, ImpairmentCounts
+from evtol.wire.motor_bus.steps import StatusFill, StepCollector, StepCounts, StepEvent, StepTracker
 
 __all__ = [
     "COMMAND_ID_BASE",
@@ -38,12 +42,17 @@ __all__ = [
     "N_ESC",
     "STATUS_ID_BASE",
     "STEP_MODULUS",
+    "BusImpairment",
     "DecodeStats",
     "EscCommand",
     "EscElectrical",
     "EscFlags",
     "EscFrame",
     "EscStatus",
+    "Fate",
+    "FateDrawer",
+    "ImpairmentCounts",
+    "StatusFill",
     "MotorBusCodec",
     "StepCollector",
     "StepCounts",

@@ -141,3 +141,40 @@ class StepCollector:
         self.expected_step = _check_step(expected_step)
         self._frames = [None] * self.n_esc
         self._n = 0
+
+
+class StatusFill:
+    """The newest ``EscStatus`` of each ESC, to stand in for one lost on the bus.
+
+    ``observe(status)`` keeps the status if it is the newest of its ESC (by step, modulo 2**32).
+    ``fill(got)``: ``got`` maps ESC (1..n_esc) -> status for one step, some ESCs missing; returns
+    (a complete map, the ESCs filled with their previous status) or None when a missing ESC has never
+    reported (nothing to stand in). ``filled`` counts the statuses filled so far.
+    """
+
+    def __init__(self, n_esc: int = N_ESC) -> None:
+        self.n_esc = n_esc
+        self._last: list = [None] * n_esc
+        self.filled = 0
+
+    def observe(self, status) -> None:
+        i = status.esc - 1
+        last = self._last[i]
+        if last is None or (status.step - last.step) % STEP_MODULUS < STEP_MODULUS // 2:
+            self._last[i] = status
+
+    def last(self, esc: int):
+        """The newest status of ESC ``esc``, or None."""
+        return self._last[esc - 1]
+
+    def fill(self, got: dict) -> tuple[dict, tuple[int, ...]] | None:
+        missing = tuple(i for i in range(1, self.n_esc + 1) if i not in got)
+        if any(self._last[i - 1] is None for i in missing):
+            return None
+        if not missing:
+            return got, ()
+        out = dict(got)
+        for i in missing:
+            out[i] = self._last[i - 1]
+        self.filled += len(missing)
+        return out, missing
