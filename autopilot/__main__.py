@@ -65,6 +65,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    gcs_cfg = None
+    if not args.no_gcs:  # checked first: a bad key file or address fails at once, before the controller is built
+        try:
+            gcs_cfg = gcs_cli.config_from_args(args, auto_statustext=False)
+        except gcs_cli.GcsOptionError as exc:
+            raise CliError(str(exc)) from None
     try:
         af = load_airframe(args.airframe)
         values = load_preset(args.preset)
@@ -104,14 +110,11 @@ def main(argv: list[str] | None = None) -> int:
     tunables.bind(core, params, args.controller, context)
     vehicle = AutopilotVehicle(app, params)
     endpoint = None
-    if not args.no_gcs:
-        # The commander and the detector send their own STATUSTEXTs (phase changes, failures found).
+    if gcs_cfg is not None:
+        # The commander and the detector send their own STATUSTEXTs (phase changes, failures found):
+        # auto_statustext is off.
         try:
-            cfg = gcs_cli.config_from_args(args, auto_statustext=False)
-        except gcs_cli.GcsOptionError as exc:
-            raise CliError(str(exc)) from None
-        try:
-            endpoint = GcsEndpoint(vehicle, params, cfg)
+            endpoint = GcsEndpoint(vehicle, params, gcs_cfg)
         except (OSError, ValueError) as exc:
             raise CliError(f"ground-station endpoint: {exc}") from None
         vehicle.complete = endpoint.complete

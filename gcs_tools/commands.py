@@ -21,6 +21,7 @@ Flight commands (each bounded by its timeout, each raising ``ToolError`` with on
 
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 from collections.abc import Callable
@@ -110,6 +111,12 @@ class Session:
         return session
 
     def close(self) -> None:
+        """Give up control of the vehicle, if this session had it (CHANGE_OPERATOR_CONTROL release, not waited
+        for: the vehicle ignores it from a ground station without control), and close the link; the next
+        ground station, from any port, can then command at once instead of after the controller timeout."""
+        if self.link.remote is not None and self.link.target_system is not None:
+            with contextlib.suppress(Exception):  # noqa: BLE001 - closing must not fail
+                self.link.send(MAV.MAVLink_change_operator_control_message(self.link.target_system, 1, 0, b""))
         self.link.close()
 
     def __enter__(self) -> Session:

@@ -137,7 +137,11 @@ def test_control_goes_to_the_first_then_passes_on_silence_or_take_over_only():
     assert ok and text == "pilot: GCS 127.0.0.1:2 has control (127.0.0.1:1 silent)"
     assert arb.take_over(a, 6.1) == "pilot: GCS 127.0.0.1:1 took over from 127.0.0.1:2"
     assert not arb.release(b, 6.2) and arb.release(a, 6.2) and arb.active(6.2) is None
-    assert arb.request(b, 6.3) == (True, "")
+    arb.heard(a, 6.25)  # a heartbeat after the release does not give control back
+    assert arb.active(6.25) is None
+    assert arb.request(b, 6.3) == (True, "pilot: GCS 127.0.0.1:2 has control (127.0.0.1:1 released)")
+    arb.release(b, 6.4)
+    assert arb.request(b, 6.5) == (True, "")  # taken back by the one that released it: nothing to tell
 
 
 def test_rate_limiter_allows_a_burst_then_the_rate():
@@ -266,6 +270,40 @@ def test_refusals_are_rate_limited_to_the_sender_and_never_echo_its_text():
         assert 5 <= len(texts) <= 6  # the burst, plus at most one token refilled in 0.12 s
         assert all(re.fullmatch(r"param rejected: unknown '[A-Za-z0-9_?]*'", t) for t in texts), texts
         assert rig.a.of("STATUSTEXT", ia) == [] and rig.ep.stats.texts_suppressed >= 94
+
+
+def test_a_gcs_tools_command_gives_control_back_when_it_exits():
+    """A tool that commanded releases control on exit (CHANGE_OPERATOR_CONTROL 1), so another ground station can
+    fly at once, not after the 3 s controller timeout; a ground station that does not release keeps it."""
+    from gcs_tools.__main__ import main as gcs_main
+    from tests.test_signing import climbing_rig
+
+    def arm_from_another_port(vehicle_addr) -> int:
+        with contextlib.closing(_socket()) as s:
+            other = Station(s, vehicle_addr, None)
+            other.send(mavlink.MAVLink_command_long_message(1, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0))
+            _wait(lambda: (other.drain(), other.of("COMMAND_ACK"))[1], 5.0)
+            result = other.of("COMMAND_ACK")[0].result
+            other.send(mavlink.MAVLink_command_long_message(1, 1, ARM, 0, 0, 0, 0, 0, 0, 0, 0))
+            other.send(mavlink.MAVLink_change_operator_control_message(1, 1, 0, b""))
+            return result
+
+    with climbing_rig(None) as (port, vehicle):
+        assert gcs_main(["params", "set", "MIS_TAKEOFF_ALT", "4", "--port", str(port)]) == 0
+        assert arm_from_another_port(vehicle.endpoint_address) == mavlink.MAV_RESULT_ACCEPTED
+    with climbing_rig(None) as (port, vehicle), contextlib.closing(_socket()) as s:
+        stays = Station(s, vehicle.endpoint_address, None)
+        stays.send(mavlink.MAVLink_param_set_message(1, 1, b"MIS_TAKEOFF_ALT", 5.0, mavlink.MAV_PARAM_TYPE_REAL32))
+        _wait(lambda: (stays.drain(), stays.of("PARAM_VALUE"))[1], 5.0)
+        assert arm_from_another_port(vehicle.endpoint_address) == mavlink.MAV_RESULT_DENIED
+
+
+def _wait(pred, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not reached")
+        time.sleep(0.01)
 
 
 # ------------------------------------------------------------------------------------------ two processes

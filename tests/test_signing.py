@@ -12,10 +12,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import logging
-import os
 import socket
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -32,7 +29,7 @@ from autopilot.gcs import signing as ap_signing
 from autopilot.gcs.signing import SetupAction, SigningKey, SigningKeyError, load_key_file, setup_signing_action
 from autopilot.tunables import default_store
 from gcs_tools import signing as tool_signing
-from tests.procs import REPO, free_ports, stack
+from tests.procs import free_ports, stack, wait
 from tests.test_gcs_endpoint import FakeVehicle
 
 PASSPHRASE = "correct-horse-battery-staple"
@@ -115,15 +112,16 @@ def test_the_cli_binds_off_loopback_only_with_signing_or_the_loud_opt_out(tmp_pa
 
 def test_a_bad_key_file_ends_both_clis_with_exit_2_and_one_line(tmp_path):
     kf = _key_file(tmp_path, b"k" * 32, 0o644)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    ap = subprocess.run([sys.executable, "-m", "autopilot", "--signing-key-file", str(kf), "--reconnect-timeout",
-                         "1"], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
-    tool = subprocess.run([sys.executable, "-m", "gcs_tools", "params", "list", "--signing-key-file", str(kf),
-                           "--timeout", "1"], cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
-    for p in (ap, tool):
-        lines = p.stderr.strip().splitlines()
-        assert p.returncode == 2 and len(lines) == 1 and "lets others read it" in lines[0], p.stderr
-        assert "kkkk" not in p.stderr + p.stdout
+    with stack() as st:
+        ap = st.start("autopilot", "--signing-key-file", str(kf), "--reconnect-timeout", "1", log=tmp_path / "ap.txt")
+        tool = st.start("gcs_tools", "params", "list", "--signing-key-file", str(kf), "--timeout", "1",
+                        log=tmp_path / "tool.txt")
+        codes = (wait(ap, 120), wait(tool, 60))
+    for code, name in zip(codes, ("ap.txt", "tool.txt"), strict=True):
+        out = (tmp_path / name).read_text()
+        lines = out.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and "lets others read it" in lines[0], out
+        assert "kkkk" not in out
 
 
 # ------------------------------------------------------------------------------------------ in process
@@ -413,13 +411,14 @@ def test_setup_signing_turns_signing_on_and_the_vehicle_then_refuses_unsigned(ca
 @contextlib.contextmanager
 def climbing_rig(key: SigningKey | None, speed: float = 4.0):
     """tests/test_gcs_tools.py's endpoint rig (the ClimbingVehicle polled by a thread at ``speed`` x real time),
-    with signing; yields (port, vehicle)."""
+    with signing; yields (port, vehicle); ``vehicle.endpoint_address`` is the endpoint's own address."""
     from tests.test_gcs_tools import ClimbingVehicle
 
     (port,) = free_ports(1, socket.SOCK_DGRAM)
     vehicle = ClimbingVehicle()
     cfg = GcsConfig(links=(LinkConfig("gcs", "127.0.0.1", 0, "127.0.0.1", port),), signing_key=key)
     ep = GcsEndpoint(vehicle, default_store(), cfg)
+    vehicle.endpoint_address = ep.local_address("gcs")
     stop = threading.Event()
 
     def loop() -> None:

@@ -2,14 +2,16 @@
 
 Inputs: UDP datagrams from ground stations and API clients; ``VehicleTelemetry`` snapshots from a
 ``VehicleAPI``; the ``ParamStore``; the sim time ``now_s`` passed to ``poll``.
-Outputs: HEARTBEAT, telemetry streams, command acknowledgements, PARAM_VALUE, mission-protocol
-answers and STATUSTEXT on every link; calls to ``VehicleAPI`` for commands.
+Outputs: HEARTBEAT, telemetry streams and the vehicle's STATUSTEXT to every ground station of every link;
+command acknowledgements, PARAM_VALUE, mission-protocol answers and refusal texts to the ground station that
+asked; calls to ``VehicleAPI`` for commands (flight-changing ones only from the controlling ground station).
 
 Links (PX4 SITL's ports, px4-rc.mavlink): "gcs" bound on 127.0.0.1:18570 sending to 127.0.0.1:14550
 (QGroundControl, MAVProxy), "api" bound on 127.0.0.1:14580 sending to 127.0.0.1:14540 (MAVSDK,
-scripts). Each link learns its remote from the last datagram that carried a valid MAVLink message,
-so a client sending from another port gets its replies there. Loopback only unless
-``GcsConfig.allow_non_loopback``; multicast and broadcast addresses are always refused.
+scripts). Each link sends to its default remote always and to every ground station heard from in the last
+few seconds (``peers``), each with its own sequence numbers and stream rates. Loopback only unless
+``GcsConfig.allow_non_loopback`` (the CLI allows it only with signing, ``cli``); multicast and broadcast
+addresses are always refused. MAVLink 2 signing with ``GcsConfig.signing_key`` (``signing``).
 
 Non-blocking: ``poll(now_s)`` reads what is pending (bounded per poll), dispatches each message
 through a table (message type -> handler, each guarded: an exception is counted, the link lives on),
@@ -23,7 +25,11 @@ mavutil connection binds a fixed local port and sends to a default remote before
 
 Modules (split as PX4 splits its mavlink module):
 
-- ``links``: ``LinkConfig``, ``GCS_LINK``, ``API_LINK``, the address rules, ``UdpLink`` (socket + encoder).
+- ``links``: ``LinkConfig``, ``GCS_LINK``, ``API_LINK``, the address rules, ``UdpLink`` (socket, parser and
+  destinations), ``Sender`` (who a message came from, as handlers see it).
+- ``peers``: the destinations of a link, the controlling ground station, the refusal-text rate limit.
+- ``signing``: the key and its file, what may stay unsigned, pymavlink's signing with a fix, SETUP_SIGNING.
+- ``cli``: the ground-station options of ``python -m autopilot`` and the remote-bind policy.
 - ``config``: ``GcsConfig`` (validated settings) and ``GcsStats`` (the counters).
 - ``endpoint``: ``GcsEndpoint``: poll loop, receiver and dispatch table, sequence tracking, stream
   scheduling and the stream commands (message intervals, REQUEST_MESSAGE).

@@ -4,11 +4,14 @@ Inputs: UDP datagrams (``UdpLink``); ``VehicleTelemetry`` snapshots from the ``V
 ``ParamStore``; the sim time ``now_s`` passed to ``poll``.
 Outputs: whatever the protocol handlers answer, the telemetry streams when they are due, STATUSTEXT.
 
-One ``poll(now_s)``: read what is pending on each link (bounded), parse it, drop what is not a valid
-message from someone else, learn the sender's address, count sequence gaps, and dispatch each message
+One ``poll(now_s)``: read what is pending on each link (bounded, and per sender address), parse it (with
+signing on, pymavlink drops what is unsigned, wrongly signed or replayed), drop what is not a valid message
+from someone else, note the sender as a ground station to stream to, count sequence gaps, dispatch each message
 through a table (message type -> handler, each guarded: an exception is counted, the link lives on);
 then expire pending commands, send a batch of any parameter-list transfer, and send the streams that
-are due at their rates in sim time. Nothing here reads the wall clock.
+are due at their rates in sim time. The streams run on sim time; how long a ground station has been silent
+(peers, control) is measured on an injected monotonic clock, and signing timestamps and SYSTEM_TIME on an
+injected wall clock, so a test drives all three.
 
 The handlers live with their protocol: ``param_protocol.ParamProtocol``,
 ``command_protocol.CommandProtocol`` and ``mission_ftp.MissionFtp``; the stream messages are built by
@@ -41,7 +44,7 @@ from autopilot.gcs.config import GcsConfig, GcsStats
 from autopilot.gcs.links import Sender, UdpLink
 from autopilot.gcs.mission_ftp import MissionFtp
 from autopilot.gcs.param_protocol import ParamProtocol, param_value_message
-from autopilot.gcs.peers import ControlArbiter, Destination, PeerId, RateLimiter, peer_label
+from autopilot.gcs.peers import ControlArbiter, Destination, PeerId, RateLimiter
 from autopilot.gcs.signing import SetupAction, SigningKey, setup_signing_action, signing_timestamp
 from autopilot.gcs.statustext import StateChangeReporter, StatustextEncoder
 from autopilot.gcs.streams import STREAM_RATE_PARAMS, STREAMS, StreamDef, StreamInputs, heartbeat
@@ -574,8 +577,9 @@ class GcsEndpoint:
     # ------------------------------------------------------------------ control and signing
     def _on_change_operator_control(self, lk: Sender, m) -> None:
         """CHANGE_OPERATOR_CONTROL: control_request 0 takes control now (a deliberate take-over; every ground
-        station is told), 1 gives it up. The passkey is ignored: signing is the authentication. Answered with
-        CHANGE_OPERATOR_CONTROL_ACK (ack 0 done, 3 'already under control' for a release by another one)."""
+        station is told), 1 gives it up (silently; whoever takes it next is announced). The passkey is ignored:
+        signing is the authentication. Answered with CHANGE_OPERATOR_CONTROL_ACK (ack 0 done, 3 'already under
+        control' for a release by another one)."""
         if m.target_system not in (0, self._cfg.system_id):
             self._stats.not_for_us += 1
             return
@@ -586,9 +590,8 @@ class GcsEndpoint:
             ack = 0
             self.statustext(mavlink.MAV_SEVERITY_NOTICE, text)
         elif m.control_request == 1:
+            # Silent (gcs_tools releases on exit): the next ground station to take control is announced.
             ack = 0 if self._arbiter.release(lk.peer, now) else 3
-            if ack == 0:
-                self.statustext(mavlink.MAV_SEVERITY_NOTICE, f"pilot: GCS {peer_label(lk.peer)} released control")
         else:
             ack = 3
             self.refusal(lk, f"control: request {m.control_request} is not 0 (take) or 1 (release)")

@@ -121,18 +121,20 @@ class ControlArbiter:
         if not (math.isfinite(timeout_s) and timeout_s > 0):
             raise ValueError("control timeout must be > 0 s")
         self.timeout_s = timeout_s
-        self.controller: PeerId | None = None
+        self.controller: PeerId | None = None  # the last ground station to have had control
         self._last_heard_s = -math.inf
+        self._released = False
         self.handovers = 0
 
     def heard(self, peer: PeerId, now_s: float) -> None:
         """Any valid message from ``peer``: the controller is not silent."""
-        if peer == self.controller:
+        if peer == self.controller and not self._released:
             self._last_heard_s = now_s
 
     def active(self, now_s: float) -> PeerId | None:
-        """The controlling ground station now (None: nobody, or it has been silent too long)."""
-        if self.controller is not None and now_s - self._last_heard_s > self.timeout_s:
+        """The controlling ground station now (None: nobody, it released control, or it has been silent too
+        long)."""
+        if self.controller is None or self._released or now_s - self._last_heard_s > self.timeout_s:
             return None
         return self.controller
 
@@ -150,11 +152,11 @@ class ControlArbiter:
         if active is None:
             # Taking control of a vehicle nobody controlled is silent (one ground station sees what it saw
             # before); a hand-over from a ground station that fell silent is told to every one.
-            previous = self.controller
+            previous, why = self.controller, "released" if self._released else "silent"
             self._take(peer, now_s)
             if previous is None or previous == peer:
                 return True, ""
-            return True, f"pilot: GCS {peer_label(peer)} has control ({peer_label(previous)} silent)"
+            return True, f"pilot: GCS {peer_label(peer)} has control ({peer_label(previous)} {why})"
         return False, "denied: another GCS has control"
 
     def take_over(self, peer: PeerId, now_s: float) -> str:
@@ -167,17 +169,17 @@ class ControlArbiter:
         return f"pilot: GCS {peer_label(peer)} took over from {peer_label(previous)}"
 
     def release(self, peer: PeerId, now_s: float) -> bool:
-        """``peer`` gives up control; False if it did not have it."""
+        """``peer`` gives up control (silently: whoever takes it next is announced); False if it did not have it."""
         if self.active(now_s) != peer:
             return False
-        self.controller = None
-        self._last_heard_s = -math.inf
+        self._released = True
         return True
 
     def _take(self, peer: PeerId, now_s: float) -> None:
         if self.controller is not None and self.controller != peer:
             self.handovers += 1
         self.controller = peer
+        self._released = False
         self._last_heard_s = now_s
 
 
