@@ -113,11 +113,13 @@ def test_a_run_that_raises_or_kills_its_worker_is_retried_once_then_recorded_and
     assert campaign.main(["--controllers", ctls, "--duration", "1", "--jobs", "1", "--no-progress",
                           "--out", str(out), "--deadline", "300"]) == 0
     rows = store.read_rows(out)
-    assert [(r["outcome"], r["attempts"]) for r in rows[:2]] == [("failed", 2), ("failed", 2)]
-    assert rows[2]["outcome"] != "failed"
+    seen = [(r["outcome"], r["attempts"], r["error"]) for r in rows]
+    assert [(r["outcome"], r["attempts"]) for r in rows[:2]] == [("failed", 2), ("failed", 2)], seen
+    assert rows[2]["outcome"] != "failed", seen
     assert "RuntimeError: this controller cannot be built" in rows[0]["error"]
     assert "KilledWorker" in rows[1]["error"]
-    assert rows[2]["attempts"] == 1 and rows[2]["error"] is None
+    # (a run the scheduler had just handed to the dying worker is retried like any other: 1 or 2 attempts)
+    assert rows[2]["attempts"] in (1, 2) and rows[2]["error"] is None, seen
 
 
 def test_an_existing_cluster_given_by_scheduler_listens_on_loopback_and_gives_the_same_rows(one_worker, tmp_path):

@@ -5,9 +5,9 @@ By default a ``LocalCluster`` of ``workers`` single-threaded worker processes, s
 workers must be able to import this package. A run whose task raises, or whose worker dies, is submitted once
 more (``MAX_ATTEMPTS`` = 2 in all) and then reported as failed with the error; the campaign goes on. On the
 LocalCluster the scheduler's own retry of tasks on a dead worker is off (``allowed-failures`` 0) and a worker
-holds one run at a time (``worker-saturation`` 1.0), so a run is tried exactly twice and a dying worker takes no
-other run with it; an existing scheduler keeps its setting (Dask's default retries a dead worker's task 3
-times) and this retry comes on top.
+holds one run at a time (``worker-saturation`` 1.0), so a run is tried exactly twice and a dying worker seldom
+takes another run with it (one the scheduler had just handed it is retried like any other); an existing
+scheduler keeps its setting (Dask's default retries a dead worker's task 3 times) and this retry comes on top.
 
 The rows do not depend on which worker ran what, nor in which order: a run is a pure function of its spec.
 ``serial`` runs everything in this process, one after another, with the same retry (for debugging).
