@@ -166,8 +166,8 @@ def test_two_ground_stations_both_get_the_full_telemetry_rate():
         rig.step(5)
         assert rig.ep.destinations("gcs") == (rig.a.sock.getsockname(), rig.b.sock.getsockname())
         ia, ib = len(rig.a.inbox), len(rig.b.inbox)
-        for _ in range(4):  # 2 s of sim time; b heartbeats at 2 Hz of the (injected) monotonic clock
-            rig.step(500)
+        for _ in range(40):  # 2 s; b heartbeats at 20 Hz (the case: it cut a's ATTITUDE to 0.33 Hz)
+            rig.step(50)
             rig.heartbeat(rig.b)
         # the fake vehicle's clock stands still: rates over the 2 s of sim time the endpoint was polled
         ra, rb = len(rig.a.of("ATTITUDE", ia)) / 2.0, len(rig.b.of("ATTITUDE", ib)) / 2.0
@@ -203,13 +203,17 @@ def test_only_the_controlling_ground_station_arms_and_disarms_and_the_hand_over_
         rig.until(lambda: b.of("PARAM_VALUE", ib, lambda m: m.param_id == "SYS_FAILURE_EN"))
         b.send(mavlink.MAVLink_set_mode_message(1, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, (4 << 16) | (6 << 24)))
         rig.step(20)
+        rig.ep.params.set("SYS_FAILURE_EN", 1)  # even with injection enabled, b cannot inject
+        assert rig.command(b, mavlink.MAV_CMD_INJECT_FAILURE, mavlink.FAILURE_UNIT_SYSTEM_MOTOR,
+                           mavlink.FAILURE_TYPE_OFF, 1) == mavlink.MAV_RESULT_DENIED
+        rig.ep.params.set("SYS_FAILURE_EN", 0)
         assert rig.vehicle.calls == [("arm", True, False)] and rig.ep.params.get("SYS_FAILURE_EN") == 0
         assert b.of("PARAM_VALUE", ib, lambda m: m.param_id == "SYS_FAILURE_EN")[0].param_value == 0
         texts = [m.text for m in b.of("STATUSTEXT", ib)]
-        assert [t for t in texts if "denied" in t] == ["denied: another GCS has control"] * 4
+        assert [t for t in texts if "denied" in t] == ["denied: another GCS has control"] * 5
         assert "armed" in texts  # the vehicle's own news goes to every ground station
         assert not [m for m in a.of("STATUSTEXT", ia) if "denied" in m.text]  # told to b only
-        assert rig.ep.stats.control_refused == 4
+        assert rig.ep.stats.control_refused == 5
         # b may still watch and ask: a parameter read and its own stream rate are not flight-changing
         b.send(mavlink.MAVLink_param_request_read_message(1, 1, b"MPC_N", -1))
         rig.until(lambda: b.of("PARAM_VALUE", ib, lambda m: m.param_id == "MPC_N"))
