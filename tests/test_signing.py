@@ -343,6 +343,39 @@ def test_none_of_1000_unsigned_wrongly_signed_or_replayed_commands_is_accepted()
               f"{sum(k == 'replay' for k, _ in attacks)} replays: 0 accepted, {st.rx_bad_signature} refused")
 
 
+def test_bound_to_every_interface_with_signing_only_signed_commands_fly():
+    """--gcs-host 0.0.0.0 as the CLI builds it (signing on); the test still talks over 127.0.0.1 only."""
+    with contextlib.ExitStack() as es:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        es.callback(sock.close)
+        sock.bind(("127.0.0.1", 0))
+        sock.setblocking(False)
+        cfg = GcsConfig(links=(LinkConfig("gcs", "0.0.0.0", 0, "127.0.0.1", sock.getsockname()[1]),),
+                        allow_non_loopback=True, signing_key=SigningKey(KEY))
+        assert cfg.remote_bound
+        vehicle = FakeVehicle()
+        ep = GcsEndpoint(vehicle, default_store(), cfg)
+        es.callback(ep.close)
+        port = ep.local_address("gcs")[1]
+        gcs = Station(sock, ("127.0.0.1", port), KEY)
+        rig = SRig(ep, vehicle, [gcs])
+        intruder = rig.station(None)
+        intruder.dest = ("127.0.0.1", port)
+        es.callback(intruder.sock.close)
+        intruder.send(_arm(intruder))
+        rig.step(50)
+        assert rig.vehicle.calls == [] and intruder.inbox == []
+        gcs.send(_arm(gcs))
+        rig.until(lambda: gcs.of("COMMAND_ACK"))
+        assert gcs.of("COMMAND_ACK")[0].result == mavlink.MAV_RESULT_ACCEPTED
+        # signing cannot be switched off over the air while bound off loopback
+        gcs.send(_arm(gcs, 0.0))
+        rig.until(lambda: len(gcs.of("COMMAND_ACK")) == 2)
+        gcs.send(mavlink.MAVLink_setup_signing_message(1, 1, [0] * 32, 0))
+        rig.until(lambda: any("stays on" in m.text for m in gcs.of("STATUSTEXT")))
+        assert rig.ep.signing_on
+
+
 def test_unsigned_heartbeats_are_heard_but_make_no_peer_and_unsigned_requests_get_no_answer():
     with signed_rig() as (rig, gcs):
         other = rig.station(None)
