@@ -56,13 +56,15 @@ def test_the_plant_cli_refuses_bad_can_impairment_with_one_line(tmp_path) -> Non
 
 def test_hover_holds_for_60_s_with_5_percent_can_loss_and_no_false_detection(tmp_path) -> None:
     """5% of the frames lost both ways (plus 1% duplicated and 1% delayed by 1..3 steps), 60 s of hover in
-    lockstep at maximum speed: no motor isolated, altitude band under 0.2 m, and the counters account for
-    every lost frame."""
+    lockstep at maximum speed, with case 3's pitch-rate gust at the start (so the controller works) and ESC
+    telemetry noise (so the detector's margins are real): no motor isolated, altitude band under 0.2 m,
+    and the counters account for every lost frame."""
     mpath, rec, ap_log = tmp_path / "m.json", tmp_path / "r.npz", tmp_path / "ap.log"
     with stack() as st:
         plant = st.plant("--air-start", "10", "--duration", "60", "--speed-factor", "max", "--can-loss", "0.05",
-                         "--can-dup", "0.01", "--can-delay", "0.01", "--can-seed", "13", "--metrics-json",
-                         str(mpath), "--record", str(rec), log=tmp_path / "plant.log")
+                         "--can-dup", "0.01", "--can-delay", "0.01", "--can-seed", "13", "--pitch-rate-deg-s",
+                         "-2.9", "--esc-speed-noise", "0.05", "--esc-power-noise", "200", "--seed", "7",
+                         "--metrics-json", str(mpath), "--record", str(rec), log=tmp_path / "plant.log")
         st.autopilot("--reconnect-timeout", "5", log=ap_log)
         assert wait(plant, 400) == 0, (tmp_path / "plant.log").read_text()[-3000:]
     m = json.loads(mpath.read_text())
@@ -72,7 +74,7 @@ def test_hover_holds_for_60_s_with_5_percent_can_loss_and_no_false_detection(tmp
     band = float(z.max() - z.min())
     text = ap_log.read_text()
     reports = re.findall(r"CAN: (\d+) ESC status\(es\) lost so far", text)
-    print(f"altitude band {band:.4f} m; statuses: {down['frames']} sent, {down['lost']} lost, "
+    print(f"altitude band {band:.2e} m; statuses: {down['frames']} sent, {down['lost']} lost, "
           f"{down['duplicated']} duplicated, {down['delayed']} delayed; commands: {up['frames']} sent, "
           f"{up['lost']} lost, {up['delayed']} delayed, {can_['commands_held']} held; autopilot filled "
           f"{reports[-1] if reports else 0} (last report); resends {link['resends']}")

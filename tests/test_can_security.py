@@ -333,7 +333,7 @@ def test_sixteen_idle_can_clients_and_an_autopilot_restart_commanding_again_with
             beats: list[float] = []
             t_command = None
             deadline = time.monotonic() + 90
-            while time.monotonic() < deadline and (t_command is None or time.monotonic() - t_command < 4.0):
+            while time.monotonic() < deadline and (t_command is None or len([b for b in beats if b > t_command]) < 3):
                 m = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.05)
                 if m is not None and m.get_srcSystem() == 1:
                     beats.append(time.monotonic())
@@ -353,9 +353,9 @@ def test_sixteen_idle_can_clients_and_an_autopilot_restart_commanding_again_with
           f"{t_command - first_beat:.3f} s, heartbeat gaps max {gaps.max() if len(gaps) else 0:.2f} s")
     assert t_command - first_beat < 2.0
     print("heartbeats after the restart (s):", [round(b - first_beat, 2) for b in beats])
-    # 1 Hz of simulated time; on a loaded 2-core machine lockstep at --speed-factor 1 runs at ~0.5x (measured
-    # gaps 2.3 s), so the bound is loose: what it catches is silence (issue 13: 27 s without a heartbeat)
-    assert len(beats) >= 3 and gaps.max() < 5.0
+    # 1 Hz of simulated time; on a loaded 2-core machine lockstep at --speed-factor 1 ran at 0.25-0.5x (measured
+    # gaps 2.3-3.8 s), so the bound is loose: what it catches is silence (issue 13: 27 s without a heartbeat)
+    assert len(beats) >= 4 and gaps.max() < 6.0
     text = ap_log2.read_text()
     assert text.count("connected to the plant") == 1, text[-2000:]  # admitted at once, no retry storm
     plant_log = (tmp_path / "plant.log").read_text()

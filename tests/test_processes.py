@@ -239,7 +239,7 @@ def test_hil_sensor_is_sent_only_to_a_hil_client_that_asks_for_it(tmp_path):
     """The plant sends ODOMETRY every step and HIL_SENSOR only after MAV_CMD_SET_MESSAGE_INTERVAL (our
     autopilot flies on ODOMETRY and never asks); -1 turns it off again."""
     from evtol.wire import hil
-    from evtol.wire.can_tcp import TcpCanBus
+    from evtol.wire.can_tcp import TcpCanBus, default_token_path
 
     mav = mavutil.mavlink
     with stack() as st:
@@ -252,7 +252,8 @@ def test_hil_sensor_is_sent_only_to_a_hil_client_that_asks_for_it(tmp_path):
             except OSError:
                 time.sleep(0.1)
         assert link is not None
-        bus = TcpCanBus(f"127.0.0.1:{st.can_port}")
+        # the plant starts once the autopilot's CAN connection is in: this scripted one presents the token
+        bus = TcpCanBus(f"127.0.0.1:{st.can_port}", token_file=default_token_path(st.can_port))
         try:
             def count(seconds: float) -> dict:
                 seen: dict = {}
