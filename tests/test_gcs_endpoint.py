@@ -879,6 +879,24 @@ def test_a_float_under_a_narrow_integer_type_is_not_read_off_its_low_bytes():
     assert store.get("GCS_RATE_ATT") == 7.0
 
 
+def test_a_float_parameter_is_never_read_off_the_bits_of_its_value():
+    """Found by bench/hostile.py: 1e30 sent as INT32 has the bits of 1900671690, inside the MPC_Q_* weights'
+    range, so one packet per weight set them all to 1.9e9. A float parameter takes the float or nothing."""
+    from autopilot.tunables import default_store
+
+    store = default_store()
+    floats = [n for n in store.names() if store.definition(n).kind == "float"]
+    before = {n: store.get(n) for n in store.names()}
+    for name in floats:
+        for ptype in (mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_UINT32):
+            for raw in (1e30, -1e30, 3.4e38, -2.5e-30):
+                ok, _ = _set_as_the_endpoint_does(store, name, raw, ptype)
+                assert not ok, (name, ptype, raw)
+    assert {n: store.get(n) for n in store.names()} == before
+    assert _set_as_the_endpoint_does(store, "MPC_Q_VZ", 2e6, mavlink.MAV_PARAM_TYPE_INT32)[0]  # a C-cast integer
+    assert store.get("MPC_Q_VZ") == 2e6
+
+
 def test_ten_thousand_random_parameter_sets_leave_every_value_finite_and_in_range():
     from autopilot.tunables import default_store
 

@@ -49,11 +49,13 @@ def decode_param_set_value(params: ParamStore, name: str, raw: float, param_type
 
     REAL32: the float itself. Integer types: per MAVLink the float's bytes hold the integer (bytewise,
     PX4/QGC/MAVSDK), the bytes the type does not use being zero; some clients C-cast instead (MAVProxy,
-    pymavlink scripts). The bytewise reading is taken when those unused bytes are zero and the integer is in
-    the parameter's range; otherwise the float itself when it is an integer of the claimed type's range (a
-    C-cast integer k != 0 has a bit pattern >= 0x3F800000, a small bytewise integer is a denormal float, so
-    within +-2**24 the two never collide); anything else is refused. A non-finite float is refused under every
-    type: its bits read as an integer would be a plausible 0 (UINT8/16) or 2143289344 (INT32).
+    pymavlink scripts). The bytewise reading is taken when those unused bytes are zero, the integer is in
+    the parameter's range, and either the parameter is an int one or the float is a denormal: a float
+    parameter is never read off a normal float's bits (any float's bits are some INT32). Otherwise the
+    float itself when it is an integer of the claimed type's range (a C-cast integer k != 0 has a bit
+    pattern >= 0x3F800000, a small bytewise integer is a denormal float, so within +-2**24 the two never
+    collide); anything else is refused. A non-finite float is refused under every type: its bits read as
+    an integer would be a plausible 0 (UINT8/16) or 2143289344 (INT32).
     """
     if param_type == mavlink.MAV_PARAM_TYPE_REAL32:
         return raw, ""
@@ -62,17 +64,23 @@ def decode_param_set_value(params: ParamStore, name: str, raw: float, param_type
         return None, f"{name}: param_type {param_type} unsupported"
     if not math.isfinite(raw):
         return None, f"{name}: {raw} is not finite"
-    bits = struct.pack("<f", raw)
-    size = struct.calcsize(fmt)
-    bytewise = float(struct.unpack(fmt, bits[:size])[0])
     d = params.definition(name)
-    if bits[size:] == bytes(4 - size) and d.min <= bytewise <= d.max:
-        return bytewise, ""
+    if d.kind == "int" or abs(raw) < _FLT_MIN_NORMAL:
+        # Bytewise for an int parameter, or when the float is a denormal (the bits of an integer below
+        # 2**23: no value a client means as a float). Never a normal float's bits for a float parameter:
+        # every float is some INT32 (1e30 -> 1900671690, inside the MPC_Q_* weights' range).
+        bits = struct.pack("<f", raw)
+        size = struct.calcsize(fmt)
+        bytewise = float(struct.unpack(fmt, bits[:size])[0])
+        if bits[size:] == bytes(4 - size) and d.min <= bytewise <= d.max:
+            return bytewise, ""
     lo, hi = _INT_RANGE[fmt]
     if raw == int(raw) and lo <= raw <= hi:
         return raw, ""
     return None, f"{name}: {raw:g} is not a {_TYPE_NAMES[param_type]} value"
 
+
+_FLT_MIN_NORMAL = 1.1754943508222875e-38  # the smallest normal float32
 
 _NAME_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_")
 
