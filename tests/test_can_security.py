@@ -180,6 +180,42 @@ def test_a_full_hub_never_locks_the_commander_out() -> None:
                 b.shutdown()
 
 
+def test_a_flood_of_silent_connections_cannot_evict_a_commander_whose_auth_is_in() -> None:
+    """Readers full, the waiting places full of silent connections, the commander's connection, then ten
+    more silent ones, all queued before the hub looks: the commander's AUTH is read when it is accepted."""
+    import socket
+
+    from evtol.wire.can_tcp import CONTROL_AUTH, CONTROL_ROLE, pack_control, parse_control
+
+    token = new_token()
+    with TcpCanHub(port=0, commander_token=token, max_clients=2, max_pending=4) as hub:
+        socks = []
+        try:
+            for _ in range(2 + 4):
+                socks.append(socket.create_connection(hub.address))
+                time.sleep(0.01)
+                hub.poll(0.05)
+            assert hub.n_clients == 2 and hub.n_pending == 4
+            cmd = socket.create_connection(hub.address)
+            cmd.sendall(pack_control(CONTROL_AUTH, token))
+            time.sleep(0.05)
+            socks += [socket.create_connection(hub.address) for _ in range(10)]
+            time.sleep(0.05)
+            hub.poll(0.1)
+            assert hub.commander_connected and hub.stats.pending_expired >= 10
+            cmd.settimeout(WAIT_S)
+            buf = b""
+            while len(buf) < 18:
+                hub.poll(0.01)
+                buf += cmd.recv(64)
+            size, role = parse_control(buf)
+            assert role is not None and role.kind == CONTROL_ROLE and role.data[0] == 1
+            cmd.close()
+        finally:
+            for s in socks:
+                s.close()
+
+
 def test_the_token_file_is_private_and_read_back(tmp_path) -> None:
     token = new_token()
     path = tmp_path / "d" / "can-4561.token"

@@ -21,7 +21,9 @@ dropped, never relayed. A wrong token is counted, answered with a refusal and cl
 replaces the old one (an autopilot restarted while its old connection lingers). The client limit never
 locks the commander out: ``max_clients`` bounds the readers, the commander has its own slot, and a
 connection that arrives while the reader slots are full waits (receiving nothing) up to
-``auth_timeout_s`` for its AUTH, in one of ``max_pending`` places (a newcomer evicts the oldest).
+``auth_timeout_s`` for its AUTH, in one of ``max_pending`` places (a newcomer evicts the oldest); its
+first bytes are read at once when it is accepted, so a commander whose AUTH is already there is
+admitted before a flood of silent connections queued behind it can evict it.
 ``send_local_many(..., mark=k)`` follows the frames with a MARK control record to the authenticated
 clients: the end of step k, so that a client can tell a lost frame from a late one.
 """
@@ -169,7 +171,8 @@ class TcpCanHub:
         try:
             self._listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             self._listener.bind((host, port))
-            self._listener.listen(max_clients + max_pending + 1)
+            # a deep backlog: a burst of connections must not make the commander's connect wait for SYN retries
+            self._listener.listen(max(128, max_clients + max_pending + 1))
             self._listener.setblocking(False)
             self._sel.register(self._listener, selectors.EVENT_READ, None)
         except OSError:
@@ -383,6 +386,10 @@ class TcpCanHub:
                 self._clients[sock.fileno()] = c
                 self.stats.clients_accepted += 1
             self._sel.register(sock, selectors.EVENT_READ, sock.fileno())
+            if role is PENDING:
+                # The commander sends its AUTH as soon as it is connected, so it is usually here already:
+                # read it now, before the next connection in the queue could evict this one.
+                self._read(c)
 
     def _expire_pending(self) -> None:
         now = time.monotonic()
