@@ -260,11 +260,12 @@ def varied_axes(rows: list[dict]) -> list[list]:
 
 
 def worst_rows(rows: list[dict], n: int) -> list[dict]:
-    """The n worst rows: worst outcome first, then the largest altitude loss and tilt."""
+    """The n worst flown rows (failed runs are listed apart): worst outcome first, then the largest altitude loss
+    and tilt."""
     def key(r):
         return (SEVERITY[r["outcome"]], -(r["altitude_loss_m"] or 0.0), -(r["max_tilt_deg"] or 0.0), r["index"])
 
-    return sorted(rows, key=key)[:n]
+    return sorted((r for r in rows if r["outcome"] != "failed"), key=key)[:n]
 
 
 def write_report(results: Path, out: Path, n_worst: int = 10) -> Path:
@@ -346,14 +347,25 @@ def write_report(results: Path, out: Path, n_worst: int = 10) -> Path:
                      _fmt(r["altitude_loss_m"]), _fmt(r["max_tilt_deg"], 1),
                      _fmt(r["peak_motor_power_eq10_pct"], 1), f"`{cmd}`"])
     md += [f"## The {len(body)} worst cases", "",
-           "Worst outcome first, then the largest altitude loss. Each command flies the run again in "
+           "Worst outcome first, then the largest altitude loss (failed runs are in the next section). Each command "
+           "flies the run again in "
            "`sitl.run` (its --json metrics equal the row's); the files are in `cases/`.", "",
            _md_table(["run", "outcome", "motor", "power", "motor2", "pitch deg/s", "mismatch", "controller",
                       "alt loss m", "tilt deg", "peak eq.(10) %", "replay"], body), ""]
-    errors = Counter(r["error"] for r in rows if r["outcome"] == "failed")
-    if errors:
+    failed = [r for r in rows if r["outcome"] == "failed"]
+    if failed:
+        groups: dict[str, list[dict]] = defaultdict(list)
+        for r in failed:
+            groups[r["error"] or ""].append(r)
+        body = []
+        for err, rs in sorted(groups.items(), key=lambda kv: -len(kv[1])):
+            cases = sorted({f"{r['controller']} m{r['motor']} p{r['power']:g}" for r in rs})
+            first = spec_of(rs[0])
+            cmd = write_replay(first, af, plant_airframe(af, first), out / "cases")
+            body.append([len(rs), f"`{err}`", ", ".join(cases[:12]) + (" ..." if len(cases) > 12 else ""),
+                         f"`{cmd}`"])
         md += ["## Failed runs (raised on both attempts)", "",
-               _md_table(["runs", "error"], [[n, f"`{e}`"] for e, n in errors.most_common()]), ""]
+               _md_table(["runs", "error", "cases (controller, motor, power)", "replay the first"], body), ""]
     path = out / "report.md"
     path.write_text("\n".join(md))
     return path
