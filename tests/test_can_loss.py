@@ -76,7 +76,8 @@ def test_hover_holds_for_60_s_with_5_percent_can_loss_and_no_false_detection(tmp
     reports = re.findall(r"CAN: (\d+) ESC status\(es\) lost so far", text)
     print(f"altitude band {band:.2e} m; statuses: {down['frames']} sent, {down['lost']} lost, "
           f"{down['duplicated']} duplicated, {down['delayed']} delayed; commands: {up['frames']} sent, "
-          f"{up['lost']} lost, {up['delayed']} delayed, {can_['commands_held']} held; autopilot filled "
+          f"{up['lost']} lost, {up['duplicated']} duplicated, {up['delayed']} delayed, {can_['commands_held']} held; "
+          f"late {link['commands_late']}, duplicate {link['commands_duplicate']}; autopilot filled "
           f"{reports[-1] if reports else 0} (last report); resends {link['resends']}")
     assert link["steps"] == 60_000
     assert "lost power" not in text, [ln for ln in text.splitlines() if "lost power" in ln]
