@@ -52,12 +52,6 @@ def test_a_small_campaign_on_a_loopback_local_cluster_writes_every_run_in_campai
     # (the same physics and flight software as sitl.run: test_a_row_replays_in_sitl_run_with_the_same_metrics)
 
 
-def test_one_and_two_workers_give_the_same_rows_bit_for_bit(one_worker, tmp_path):
-    out = tmp_path / "two.csv"
-    assert campaign.main([*SMALL, "--jobs", "2", "--out", str(out), "--deadline", "300"]) == 0
-    assert store.comparable(store.read_rows(out)) == store.comparable(store.read_rows(one_worker))
-
-
 def test_resume_after_a_partial_file_with_a_torn_last_line_equals_the_uninterrupted_run(one_worker, tmp_path):
     lines = one_worker.read_text().splitlines(keepends=True)
     part = tmp_path / "part.csv"
@@ -122,15 +116,15 @@ def test_a_run_that_raises_or_kills_its_worker_is_retried_once_then_recorded_and
     assert rows[2]["attempts"] in (1, 2) and rows[2]["error"] is None, seen
 
 
-def test_an_existing_cluster_given_by_scheduler_listens_on_loopback_and_gives_the_same_rows(one_worker, tmp_path):
-    """A cluster started apart from the campaign (here in the test process), the campaign a real command line
-    given its address: the rows of the default LocalCluster."""
-    client, cluster = engine.connect(engine.EngineConfig(workers=1))
+def test_two_workers_of_an_existing_loopback_cluster_give_the_rows_of_one_worker_bit_for_bit(one_worker, tmp_path):
+    """A LocalCluster of 2 workers (the campaign's own kind, engine.connect) started apart from the campaign, which
+    is a real command line given its address (--scheduler): the same rows as the default cluster of 1 worker."""
+    client, cluster = engine.connect(engine.EngineConfig(workers=2))
     try:
         address = cluster.scheduler_address
         assert address.startswith("tcp://127.0.0.1:")
         workers = client.scheduler_info()["workers"]
-        assert workers and all(a.startswith("tcp://127.0.0.1:") for a in workers)
+        assert len(workers) == 2 and all(a.startswith("tcp://127.0.0.1:") for a in workers)
         out = tmp_path / "existing.csv"
         p = _cli(*SMALL, "--scheduler", address, "--out", str(out), "--deadline", "300", timeout=300)
         assert p.returncode == 0, p.stderr[-2000:]
@@ -240,6 +234,19 @@ def test_progress_prints_plain_lines_with_an_eta_off_a_terminal():
     assert lines[0].startswith("campaign: 1/4 runs (25%) recovered 1") and "ETA 3s" in lines[0]
     assert lines[-1].startswith("campaign: 4/4 runs (100%)")
     assert format_duration(3725) == "1h02m"
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    clock = iter(float(i) for i in range(100))
+    t = Tty()
+    p = Progress(4, 2, stream=t, clock=lambda: next(clock))  # a resumed campaign: 2 runs already done
+    p.update("lost")
+    p.update("recovered")
+    out = t.getvalue()
+    assert out.startswith("\r[") and "3/4 runs (75%)" in out and out.endswith("4/4 runs (100%) lost 1 recovered 1, "
+                                                                             "elapsed 2s, ETA 0s\n")
 
 
 def test_the_report_writes_markdown_figures_and_replay_files(one_worker, tmp_path):
