@@ -81,14 +81,15 @@ def _local_cluster(workers: int):
     import dask
     from distributed import LocalCluster
 
-    # One task per worker thread at a time (saturation 1.0): when a worker dies, only the run it was flying
-    # counts as suspect; allowed-failures 0: that run's retry is ours (MAX_ATTEMPTS), not the scheduler's.
+    # Workers' own logs are silenced: a run's error goes into its row (and the progress tally), not a traceback
+    # over the progress bar. One task per worker thread at a time (saturation 1.0): when a worker dies, the run
+    # it was flying is the suspect; allowed-failures 0: that run's retry is ours (MAX_ATTEMPTS), not Dask's.
     with dask.config.set({"distributed.scheduler.allowed-failures": 0,
                           "distributed.scheduler.worker-saturation": 1.0}):
         with warnings.catch_warnings():  # the HTTP endpoint (loopback too) takes another port when 8787 is busy
             warnings.filterwarnings("ignore", message="Port .* is already in use", category=UserWarning)
             return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                scheduler_port=0, dashboard_address=None, silence_logs=logging.ERROR)
+                                scheduler_port=0, dashboard_address=None, silence_logs=logging.CRITICAL)
 
 
 def connect(cfg: EngineConfig):
