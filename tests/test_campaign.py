@@ -268,3 +268,12 @@ def test_docs_name_every_axis_flag_and_outcome():
     missing = [a.flag for a in AXES if f"`{a.flag}`" not in text or f"`{a.name}`" not in text]
     missing += [o for o in OUTCOMES if f"`{o}`" not in text]
     assert not missing, missing
+
+
+def test_the_docs_report_is_the_grid_of_its_campaign_file_run_for_run():
+    """docs/campaign/results.csv holds exactly the runs of docs/campaign/campaign.toml, in order: the run ids are
+    stable (a change to RunSpec that renames runs shows here, and the docs report is then stale)."""
+    runs = Campaign(**load_campaign_file(REPO / "docs" / "campaign" / "campaign.toml")).runs()
+    rows = store.read_rows(REPO / "docs" / "campaign" / "results.csv")
+    assert len(runs) == len(rows) >= 500
+    assert [s.run_id for s in runs] == [r["run_id"] for r in rows]
