@@ -195,6 +195,20 @@ def test_vehicle_api_protocol_is_satisfied_by_the_fake() -> None:
 
 
 # ---------------------------------------------------------------- heartbeat and modes
+def test_a_change_of_armed_mode_or_system_state_is_heartbeated_at_once_not_a_second_later(rig: Rig) -> None:
+    """A failsafe (system state CRITICAL) reaches the ground station within a poll; the 1 Hz ones go on."""
+    rig.step(50)  # 50 ms after the first HEARTBEAT: the next one is 950 ms away
+    since = rig.mark()
+    rig.vehicle.tel = replace(rig.vehicle.tel, system_status=mavlink.MAV_STATE_CRITICAL)
+    rig.step(25)  # the next stream due (ATTITUDE and the like, well under 25 ms) carries the change
+    hbs = rig.collect("HEARTBEAT", since)
+    assert [hb.system_status for hb in hbs] == [mavlink.MAV_STATE_CRITICAL]
+    assert rig.ep.stats.heartbeats_on_change == 1
+    since = rig.mark()
+    rig.step(200)  # nothing changes: no extra heartbeat
+    assert rig.collect("HEARTBEAT", since) == []
+
+
 def test_heartbeat_is_px4_hexarotor_mavlink2_with_mode_and_status(rig: Rig) -> None:
     hb = rig.expect("HEARTBEAT")
     assert hb.get_msgbuf()[0] == mavlink.PROTOCOL_MARKER_V2

@@ -71,6 +71,8 @@ def test_autopilot_restart_keeps_altitude_past_an_idle_hil_connection_and_plant_
         g.pump(stepping, 10, "the plant stepping again with the new autopilot")
         resumed_s = time.monotonic() - t_up
         alt_after = _rel_alt(g)
+        print(f"stepping again {resumed_s:.3f} s after the new autopilot's first heartbeat; "
+              f"altitude {alt_before:.4f} m before, {alt_after:.4f} m after")
         assert resumed_s < 2.0, resumed_s
         assert abs(alt_after - alt_before) < 0.05, (alt_before, alt_after)
         assert abs(alt_after - 10.0) < 0.1, alt_after
@@ -89,7 +91,9 @@ def test_autopilot_restart_keeps_altitude_past_an_idle_hil_connection_and_plant_
 
         g.last.pop("HEARTBEAT", None)
         g.pump(told, 5, "STATUSTEXT and failsafe state after the plant died")
-        assert time.monotonic() - t_kill < 1.0 + 0.2  # the pump's own read granularity is 0.2 s
+        told_s = time.monotonic() - t_kill
+        print(f"plant SIGKILL: STATUSTEXT and failsafe state after {told_s:.3f} s")
+        assert told_s < 1.0
         for s in idle:
             s.close()
     ap2 = (tmp_path / "ap2.log").read_text()

@@ -152,6 +152,7 @@ class GcsStats:
     param_sets_accepted: int = 0
     param_sets_refused: int = 0
     statustexts_sent: int = 0
+    heartbeats_on_change: int = 0  # extra HEARTBEATs sent at once because armed, mode or system state changed
     time_resets: int = 0
     seq_gaps: dict[int, int] = field(default_factory=dict)
     seq_duplicates: int = 0

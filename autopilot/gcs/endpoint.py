@@ -118,6 +118,7 @@ class GcsEndpoint:
         self._now_us = 0
         self._started = False
         self._telemetry: VehicleTelemetry | None = None  # the last good snapshot
+        self._heartbeat_key: tuple | None = None  # (armed, mode, system state) of the last snapshot streamed
         self._last_telemetry_us: int | None = None
         self._earliest_due_us: float | None = None  # no stream is due before this sim time (None: rescan)
         self._telemetry_ok = False
@@ -492,6 +493,17 @@ class GcsEndpoint:
         if not due and not (self._cfg.auto_statustext and stale):
             return
         tel = self._fetch_telemetry()
+        if tel is not None:
+            # A HEARTBEAT at once when what it says changes (armed, mode, system state: a failsafe, an arming),
+            # besides the 1 Hz ones, so that a ground station sees a failsafe within a poll, not a second later.
+            key = (tel.armed, tel.flight_mode, tel.system_status)
+            if self._heartbeat_key is not None and key != self._heartbeat_key:
+                hb = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+                queued = {id(lk) for lk, m in due if m == hb}
+                due.extend((lk, hb) for link in self._links.values() for lk in link.peers.destinations()
+                           if id(lk) not in queued and self._interval_us(lk, hb) is not None)
+                self._stats.heartbeats_on_change += 1
+            self._heartbeat_key = key
         built: dict[int, list] = {}
         for lk, msg_id in due:
             if msg_id not in built:
