@@ -15,8 +15,9 @@ $(STAMP): pyproject.toml
 	$(VPY) -m pip install --quiet --no-deps MAVProxy==1.8.75
 	touch $(STAMP)
 
+# Two lanes on two cores (tests/conftest.py): the process tests one at a time, the in-process ones beside them.
 test: $(STAMP)
-	$(VPY) -m pytest
+	$(VPY) -m pytest -n 2 --dist loadgroup
 
 # Open loop (no controller), the adaptive LPV-MPC saving the same failure in process (case 3),
 # then the whole flight stack: plant + autopilot processes, a ground station takes off, injects

@@ -13,6 +13,7 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+import re  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -66,3 +67,37 @@ def venv_python() -> str:
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     return REPO_ROOT
+
+
+# ---- two lanes under pytest-xdist (``make test`` runs ``-n 2 --dist loadgroup``) -------------------------
+# The tests that start the plant and autopilot pair (``tests.procs.stack``) or other processes go to one
+# worker, one at a time, as they would run without xdist: a lockstep pair ping-pongs on about one core and
+# its timing checks (commanding within 2 s of a heartbeat, telemetry rates) keep the machine they were
+# written for. Everything else (in-process, CPU-bound on one core; the Dask campaign tests' own workers)
+# runs on the other worker beside them. A test is in the first lane when its function or one of its
+# fixtures starts a process.
+_STARTS_PROCESSES = re.compile(r"(?<![\w.])stack\(|Popen\(")
+
+
+def _starts_processes(item) -> bool:
+    import inspect
+
+    funcs = [getattr(item, "function", None)]
+    info = getattr(item, "_fixtureinfo", None)
+    if info is not None:
+        for defs in info.name2fixturedefs.values():
+            funcs.extend(d.func for d in defs)
+    for f in funcs:
+        try:
+            src = inspect.getsource(f)
+        except (OSError, TypeError):
+            continue
+        if _STARTS_PROCESSES.search(src):
+            return True
+    return False
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.module.__name__.rpartition(".")[2] != "test_campaign" and _starts_processes(item):
+            item.add_marker(pytest.mark.xdist_group("processes"))
