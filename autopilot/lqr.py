@@ -51,6 +51,8 @@ class LqrGain:
     u0: np.ndarray
     rho: float
     closed_loop_spectral_radius: float
+    #: Empty when K is the LQR gain; else why there is none (K is zero: the trim input, a fallback).
+    note: str = ""
 
 
 def lqr_gain(A: np.ndarray, B: np.ndarray, q_diag: np.ndarray, r_diag: np.ndarray) -> tuple[np.ndarray, float]:
@@ -103,8 +105,27 @@ class LqrController:
             rho = 1.0 if status.motor is None else rho_of_power_fraction(status.power_fraction)
             m = self.families[motor].evaluate(rho)
             sel = LQR_STATES
-            K, radius = lqr_gain(m.A[np.ix_(sel, sel)], m.B[sel], self._q, self._r)
-            g = LqrGain(K, m.x0.copy(), m.u0.copy(), float(m.rho), radius)
+            A, B = m.A[np.ix_(sel, sel)], m.B[sel]
+            note = ""
+            try:
+                K, radius = lqr_gain(A, B, self._q, self._r)
+            except (np.linalg.LinAlgError, ValueError):
+                # A total loss: the failed rotor's speed is no longer controllable and, stopped (and the
+                # opposite rotor nearly so at the trim), sits on the unit circle (drag ~ n^2 has no slope at
+                # n = 0), where solve_discrete_are often finds no solution. Design without the failed rotor's
+                # state and input (its gain row and column zero; its u_max is 0 anyway); if that fails too,
+                # no gain: the trim input, reported as a fallback on every step.
+                keep_x = np.array([i for i, j in enumerate(sel) if j != X_ROTOR.start + motor - 1])
+                keep_u = np.array([i for i in range(B.shape[1]) if i != motor - 1])
+                K = np.zeros((B.shape[1], len(sel)))
+                try:
+                    K_r, radius = lqr_gain(A[np.ix_(keep_x, keep_x)], B[np.ix_(keep_x, keep_u)],
+                                           self._q[keep_x], self._r[keep_u])
+                    K[np.ix_(keep_u, keep_x)] = K_r
+                except (np.linalg.LinAlgError, ValueError) as exc:
+                    radius = float(np.max(np.abs(np.linalg.eigvals(A))))
+                    note = f"no LQR gain at this trim (Riccati equation: {exc}); holding the trim input"
+            g = LqrGain(K, m.x0.copy(), m.u0.copy(), float(m.rho), radius, note)
             self._gains[key] = g
         return g
 
@@ -119,6 +140,10 @@ class LqrController:
             u = np.clip(g.u0, 0.0, u_max)
             return ControlOutput(u=u, u_max=u_max, u0=g.u0, rho=g.rho, dx_ref=np.zeros(N_DESIGN_STATES),
                                  fallback=True, qp_status="bad measurement")
+        if g.note:
+            self.fallback_steps += 1
+            return ControlOutput(u=np.clip(g.u0, 0.0, u_max), u_max=u_max, u0=g.u0, rho=g.rho,
+                                 dx_ref=np.zeros(N_DESIGN_STATES), fallback=True, qp_status=g.note)
         x0 = g.x0.copy()
         x0[X_DX], x0[X_DY], x0[X_DZ], x0[X_YAW] = self._hold
         dx = x - x0

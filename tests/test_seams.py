@@ -30,6 +30,45 @@ def test_the_lqr_baseline_and_the_example_controller_recover_case3_in_process(sp
     assert np.all(np.isfinite(res.u))
 
 
+def test_the_lqr_has_a_gain_for_a_total_loss_of_every_motor_or_says_why_and_holds_the_trim(airframe, monkeypatch):
+    """At power 0 the failed rotor is uncontrollable and, stopped, on the unit circle: solve_discrete_are raised
+    for motors 2, 5 and 6 (found by the campaign report: sitl.run exited with a traceback). The design then
+    drops that rotor (its gain row and column zero); when no gain can be found the controller holds the trim
+    input and reports a fallback on every step."""
+    import autopilot.lqr as lqr
+    from evtol.frames import X_ROTOR
+    from evtol.messages import FailureStatus
+
+    ctx = ControllerContext(airframe)
+    ctl = lqr.LqrController(ctx)
+    solved = 0
+    for motor in range(1, 7):
+        g = ctl.gain(FailureStatus(motor, 0.0))  # never raises
+        assert np.all(np.isfinite(g.K)), motor
+        if g.note:
+            assert "no LQR gain" in g.note and not np.any(g.K), motor
+            continue
+        solved += 1
+        assert g.closed_loop_spectral_radius <= 1.0 + 1e-9, motor
+        if not np.any(g.K[motor - 1]):  # the reduced design
+            assert not np.any(g.K[:, list(lqr.LQR_STATES).index(X_ROTOR.start + motor - 1)]), motor
+    assert solved >= 4  # measured: 5 of 6 (motor 4's trim defeats both designs)
+
+    def no_solution(*a):
+        raise np.linalg.LinAlgError("Failed to find a finite solution.")
+
+    monkeypatch.setattr(lqr, "lqr_gain", no_solution)
+    ctl = lqr.LqrController(ctx)
+    status = FailureStatus(2, 0.0)
+    g = ctl.gain(status)
+    assert "no LQR gain" in g.note and not np.any(g.K)
+    u_max = np.full(6, 200.0)
+    u_max[1] = 0.0
+    out = ctl.update(0.0, g.x0, status, u_max)
+    assert out.fallback and "no LQR gain" in out.qp_status
+    assert np.array_equal(out.u, np.clip(g.u0, 0.0, u_max)) and ctl.fallback_steps == 1
+
+
 def test_every_shipped_controller_and_a_user_class_is_a_controller(airframe):
     ctx = ControllerContext(airframe)
     for spec in ("ampc", "mpc", "lqr", EXAMPLE):
