@@ -27,15 +27,16 @@ from __future__ import annotations
 import enum
 import hashlib
 import os
-import stat
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from evtol.signing_key import MAX_KEY_FILE_BYTES, KeyFileError
+from evtol.signing_key import load_key_file as read_key_file
+
 KEY_LEN = 32
-MAX_PASSPHRASE_FILE = 1024
+MAX_PASSPHRASE_FILE = MAX_KEY_FILE_BYTES
 """Bytes; a key file longer than this is refused (it is not a passphrase)."""
 SIGNING_EPOCH_S = 1420070400
 """2015-01-01T00:00:00Z, the origin of MAVLink signing timestamps."""
@@ -85,37 +86,13 @@ def load_key_file(path: str | os.PathLike) -> SigningKey:
     """The key in ``path``: 32 raw bytes, or a one-line passphrase (hashed as MAVProxy does).
 
     Refused (``SigningKeyError``): missing, not a regular file, unreadable, readable or writable by group or
-    others, empty, longer than ``MAX_PASSPHRASE_FILE`` bytes, or text that is not one ASCII line without spaces.
+    others, empty, longer than ``MAX_PASSPHRASE_FILE`` bytes, text that is not one ASCII line without spaces,
+    an all-zero key (``evtol.signing_key``, shared with gcs_tools).
     """
-    p = Path(path)
     try:
-        st = p.stat()
-    except FileNotFoundError:
-        raise SigningKeyError(f"signing key file {p}: no such file") from None
-    except OSError as exc:
-        raise SigningKeyError(f"signing key file {p}: {exc.strerror}") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise SigningKeyError(f"signing key file {p}: not a regular file")
-    if st.st_mode & 0o077:
-        raise SigningKeyError(f"signing key file {p}: mode {stat.S_IMODE(st.st_mode):04o} lets others read it; "
-                              f"chmod 600 {p}")
-    if st.st_size == 0 or st.st_size > MAX_PASSPHRASE_FILE:
-        raise SigningKeyError(f"signing key file {p}: {st.st_size} bytes; expected {KEY_LEN} raw bytes or one "
-                              "passphrase line")
-    try:
-        data = p.read_bytes()
-    except OSError as exc:
-        raise SigningKeyError(f"signing key file {p}: {exc.strerror}") from None
-    if len(data) == KEY_LEN:
-        return SigningKey(data)
-    text = data.decode("ascii", errors="replace")
-    lines = text.splitlines()
-    if len(lines) != 1 or text.rstrip("\r\n") != lines[0]:
-        raise SigningKeyError(f"signing key file {p}: expected {KEY_LEN} raw bytes or exactly one passphrase line")
-    try:
-        return SigningKey.from_passphrase(lines[0])
-    except SigningKeyError as exc:
-        raise SigningKeyError(f"signing key file {p}: {exc}") from None
+        return SigningKey(read_key_file(path))
+    except KeyFileError as exc:
+        raise SigningKeyError(str(exc)) from None
 
 
 def signing_timestamp(wall_s: float) -> int:

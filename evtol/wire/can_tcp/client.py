@@ -260,7 +260,7 @@ class TcpCanBus(can.BusABC):
         msg = self._pop_record()
         if msg is not None:
             return msg, False
-        sock = self._live_socket()
+        self._live_socket()  # raises on a closed bus
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
@@ -268,15 +268,7 @@ class TcpCanBus(can.BusABC):
                 if deadline is not None and time.monotonic() >= deadline:
                     return None, False
                 continue
-            try:
-                data = sock.recv(_RECV_CHUNK)
-            except (BlockingIOError, InterruptedError):
-                continue
-            except OSError as exc:
-                self._fail(f"connection to the hub lost: {exc}")
-            if not data:
-                self._fail("the hub closed the connection")
-            self._in += data
+            self._fill()
             msg = self._pop_record()
             if msg is not None:
                 return msg, False
