@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from autopilot.control import HoldPoint
+from evtol.runtime import runtime_dir
 
 #: The record is rewritten at least this often while a home is set, s of simulated time.
 REFRESH_S = 0.5
@@ -62,9 +63,7 @@ class HomeRecord:
 def default_path(hil_port: int) -> Path:
     """The record of the autopilot on HIL port ``hil_port``: $XDG_RUNTIME_DIR/evtol-sitl/ (a per-user
     directory by definition) or, without it, <tmp>/evtol-sitl-<uid>/."""
-    runtime = os.environ.get("XDG_RUNTIME_DIR")
-    base = Path(runtime) / "evtol-sitl" if runtime else Path(tempfile.gettempdir()) / f"evtol-sitl-{os.getuid()}"
-    return base / f"autopilot-{int(hil_port)}-home.json"
+    return runtime_dir() / f"autopilot-{int(hil_port)}-home.json"
 
 
 def _private_dir(d: Path) -> None:

@@ -21,6 +21,8 @@ import tempfile
 from pathlib import Path
 from typing import Final
 
+from evtol.runtime import runtime_dir
+
 TOKEN_BYTES: Final = 32
 
 
@@ -33,9 +35,7 @@ def default_token_path(can_port: int) -> Path:
     port = int(can_port)
     if not 0 <= port <= 65535:
         raise ValueError(f"CAN port must be in 0..65535, got {can_port!r}")
-    runtime = os.environ.get("XDG_RUNTIME_DIR")
-    base = Path(runtime) / "evtol-sitl" if runtime else Path(tempfile.gettempdir()) / f"evtol-sitl-{os.getuid()}"
-    return base / f"can-{port}.token"
+    return runtime_dir() / f"can-{port}.token"
 
 
 def new_token() -> bytes:
