@@ -61,9 +61,12 @@ def test_resume_after_a_partial_file_with_a_torn_last_line_equals_the_uninterrup
     assert [r["attempts"] for r in store.read_rows(part)] == [1] * 5
 
 
-def test_a_campaign_killed_with_sigkill_resumes_to_the_same_rows(one_worker, tmp_path):
+@pytest.mark.parametrize("mode", [["--serial"], ["--jobs", "1"]], ids=["serial", "local-cluster"])
+def test_a_campaign_killed_with_sigkill_resumes_to_the_same_rows(one_worker, tmp_path, mode):
+    """SIGKILL to the campaign's whole process group (with a LocalCluster: its scheduler, nanny and worker
+    processes too) after two runs are on disk; ``--resume`` in the same mode runs only the rest."""
     out = tmp_path / "killed.csv"
-    p = subprocess.Popen([sys.executable, "-m", "sitl.campaign", *SMALL, "--serial", "--out", str(out)],
+    p = subprocess.Popen([sys.executable, "-m", "sitl.campaign", *SMALL, *mode, "--out", str(out)],
                          cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         t_end = time.monotonic() + 180
@@ -74,10 +77,24 @@ def test_a_campaign_killed_with_sigkill_resumes_to_the_same_rows(one_worker, tmp
     finally:
         os.killpg(p.pid, signal.SIGKILL)  # the campaign and any process it started
         p.wait(timeout=30)
+    t_end = time.monotonic() + 30
+    while time.monotonic() < t_end and _group_alive(p.pid):
+        time.sleep(0.1)
+    assert not _group_alive(p.pid), "a process of the killed campaign outlived the SIGKILL"
     n_before = len(store.read_rows(out))
     assert 2 <= n_before < 5
-    assert campaign.main([*SMALL, "--serial", "--out", str(out), "--resume"]) == 0
-    assert store.comparable(store.read_rows(out)) == store.comparable(store.read_rows(one_worker))
+    assert campaign.main([*SMALL, *mode, "--out", str(out), "--resume", "--deadline", "300"]) == 0
+    rows = store.read_rows(out)
+    assert store.comparable(rows) == store.comparable(store.read_rows(one_worker))
+    assert [r["attempts"] for r in rows] == [1] * 5
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
 
 
 CONTROLLERS = '''
