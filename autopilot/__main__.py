@@ -16,6 +16,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import json
 import math
 import sys
 from pathlib import Path
@@ -33,6 +34,7 @@ from autopilot.params import config_from_values
 from autopilot.vehicle import AutopilotVehicle
 from evtol.airframe import AirframeError, load_airframe
 from evtol.cli import CliError, Parser, add_busy_poll_option, run_cli
+from evtol.realtime import fine_timer_slack
 from evtol.wire import hil
 from evtol.wire.busy_poll import DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
 from evtol.wire.can_tcp import DEFAULT_PORT as CAN_PORT
@@ -59,6 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="where the home is kept for a restart in flight (default: a per-user runtime file "
                          "named after the HIL port, see autopilot.persist)")
     ap.add_argument("--no-state-file", action="store_true", help="keep no home across a restart")
+    ap.add_argument("--stats-json", type=Path, default=None, metavar="PATH",
+                    help="write the loop's counters (steps, busy polling, garbage-collection pauses) here at exit")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -120,6 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         vehicle.complete = endpoint.complete
         app.on_poll = endpoint.poll
         app.on_event = lambda ev: endpoint.statustext(int(ev.severity), ev.text)
+    fine_timer_slack()
     try:
         return app.run()
     except KeyboardInterrupt:
@@ -127,6 +132,11 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if endpoint is not None:
             endpoint.close()
+        if args.stats_json is not None:
+            try:
+                args.stats_json.write_text(json.dumps(app.stats(), indent=1) + "\n")
+            except OSError as exc:
+                print(f"autopilot: cannot write {args.stats_json}: {exc}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -38,9 +38,10 @@ from autopilot import persist
 from autopilot.core import FlightCore
 from evtol.frames import plant_to_design
 from evtol.messages import N_ROTORS, STEP_S, STEP_US, EscElectricalReport, EscTelemetry, FlightEvent, Severity
+from evtol.realtime import DeferredGc, GcPauses, fine_selector, quiet_gc
 from evtol.wire import hil
 from evtol.wire.busy_poll import DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
-from evtol.wire.busy_poll import BusyPoll
+from evtol.wire.busy_poll import ArrivalClock, BusyPoll
 from evtol.wire.can_tcp import DEFAULT_PORT as CAN_PORT
 from evtol.wire.can_tcp import TcpCanBus, TokenFileError, default_token_path, read_token_file
 from evtol.wire.hil import mavlink
@@ -132,6 +133,9 @@ class Autopilot:
         self._lost_since: float | None = None
         self._sel: tuple[selectors.BaseSelector, selectors.BaseSelector] | None = None  # (HIL, CAN)
         self.busy_poll = BusyPoll(opts.busy_poll_s)
+        #: Paced steps: block until just before the next is due, then poll (evtol.wire.busy_poll.ArrivalClock).
+        self.arrival = ArrivalClock()
+        self._woke_at = 0.0  # perf_counter when the last wait returned
         self._u_sent: np.ndarray | None = None  # the commands of the last step, for a repeated step
         self._last_poll_wall = 0.0
         self._gcs_clock = 0.0
@@ -142,6 +146,8 @@ class Autopilot:
         self._attempts = 0  # connection attempts since the link was lost
         self._home_written: tuple[object, float] | None = None  # (home, simulated time) last recorded
         self._resume_checked = False
+        self._gc = GcPauses()  # every garbage collection in the loop, timed (evtol.realtime)
+        self._deferred_gc = DeferredGc()
 
     def link_status(self) -> LinkStatus:
         """The plant link's state, the loop load and the latest ESC electricals (for the ground station)."""
@@ -241,11 +247,14 @@ class Autopilot:
         busy-polls first while that pays off (``busy_poll``, see evtol.wire.busy_poll).
         """
         if self._sel is None:
-            self._sel = (selectors.DefaultSelector(), selectors.DefaultSelector())
+            self._sel = (fine_selector(), fine_selector())  # sub-millisecond timeouts (evtol.realtime)
             self._sel[0].register(self.hil.fileno(), selectors.EVENT_READ)
             self._sel[1].register(self.can.fileno(), selectors.EVENT_READ)
         sel = self._sel[1 if self._odom else 0]
-        self.busy_poll.wait(lambda: sel.select(0.0), sel.select, timeout_s)
+        pre = self.arrival.block_for(time.perf_counter())
+        if not (pre > 0.0 and sel.select(min(pre, timeout_s))):  # (data that came early ends the wait)
+            self.busy_poll.wait(lambda: sel.select(0.0), sel.select, timeout_s)
+        self._woke_at = time.perf_counter()
 
     #: (the bus it belongs to, each ESC's newest status): a stand-in for a status lost on the bus
     _can_fill: tuple[TcpCanBus, StatusFill] | None = None
@@ -432,7 +441,25 @@ class Autopilot:
         enc = self.codec.encode
         self.can.send_batch([enc(EscCommand(i, v, k)) for i, v in enumerate(u.tolist(), 1)])
 
+    def stats(self) -> dict:
+        """The loop's counters, busy polling and garbage-collection pauses (``--stats-json``)."""
+        bp = self.busy_poll
+        return {**dataclasses.asdict(self.counters), "load_fraction": self.load_fraction,
+                "busy_poll": {"budget_us": round(bp.budget_s * 1e6), "hits": bp.stats.hits,
+                              "misses": bp.stats.misses, "blocked": bp.stats.blocked},
+                "gc": self._gc.stats.as_dict()}
+
     def run(self, max_wall_s: float = math.inf) -> int:
+        quiet_gc()  # start-up's objects out of the collector's way (evtol.realtime)
+        self._gc.start()
+        self._deferred_gc.start()  # collections run after a step's commands are sent, not inside a step
+        try:
+            return self._run(max_wall_s)
+        finally:
+            self._deferred_gc.stop()
+            self._gc.stop()
+
+    def _run(self, max_wall_s: float) -> int:
         wall0 = time.monotonic()
         last_hb = -1.0
         while time.monotonic() - wall0 < max_wall_s:
@@ -458,7 +485,10 @@ class Autopilot:
                 self._wait(0.05)
                 self._ingest()
                 ready = self._ready_step()
+                if ready is not None and self.busy_poll.budget_s > 0.0:
+                    self.arrival.arrived(self._woke_at)
                 if ready is None:
+                    self._deferred_gc.collect_if_due()  # nothing to answer yet (also while no plant steps)
                     if self.on_poll is not None and time.monotonic() - self._last_poll_wall > 0.02:
                         self._poll_gcs()
                 else:
@@ -477,6 +507,7 @@ class Autopilot:
                             traceback.print_exc(file=sys.stderr)
                         held = self._u_sent if self._u_sent is not None else np.zeros(N_ROTORS)
                         self._send(ready[0], held)
+                    self._deferred_gc.collect_if_due()  # the commands are out: the plant steps meanwhile
                     if self.on_poll is not None and self.counters.steps % self.opts.gcs_poll_every == 0:
                         self._poll_gcs()
                     if self.now_s - last_hb >= 1.0:

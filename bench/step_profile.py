@@ -51,9 +51,12 @@ if role == "autopilot":
     wrap(scheduler.InputLimits, "u_max", "    input limits (eq. 14)")
     wrap(controller.HoverController, "update", "    controller")
     wrap(app.Autopilot, "_send", "  ESC commands: encode + send")
+    wrap(app.MotorBusCodec, "encode", "    CAN encode (per frame, all callers)")
     wrap(app.Autopilot, "_ingest", "receive: HIL + CAN, parse")
     wrap(hil.MavStream, "poll", "  HIL recv + pymavlink parse")
     wrap(can_tcp.TcpCanBus, "recv_batch", "  CAN recv + records")
+    wrap(app.MotorBusCodec, "decode", "  CAN decode (per frame)")
+    wrap(app.hil, "plant_state_from_odometry", "decode the ODOMETRY (in the control step)")
     wrap(app.Autopilot, "_wait", "wait for the plant")
     wrap(app.Autopilot, "_poll_gcs", "ground-station endpoint")
     steps_key = "control step (flight core + send)"
@@ -90,38 +93,48 @@ except SystemExit:
 """
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=8.0)
-    ap.add_argument("--busy-poll-us", type=int, default=0)
-    ap.add_argument("--json", action="store_true")
-    args = ap.parse_args()
-    bp = ["--busy-poll-us", str(args.busy_poll_us)]
+def profile(duration_s: float, busy_poll_us: int | None) -> dict:
+    """One wrapped lockstep run of case 3: {"realtime_factor", "busy_poll_us", "plant", "autopilot"}, each
+    process's {"steps", "pieces": {name: {"calls", "cpu_us_per_step", "wall_us_per_step"}}}."""
+    bp = [] if busy_poll_us is None else ["--busy-poll-us", str(busy_poll_us)]  # None: each process's default
     with tempfile.TemporaryDirectory() as d:
         out_p, out_a, mp = Path(d) / "plant.json", Path(d) / "ap.json", Path(d) / "m.json"
         with stack() as st:
             plant = st.spawn([sys.executable, "-c", _WRAPPER, "plant", str(out_p), "--case", "case3", "--duration",
-                              str(args.duration), "--speed-factor", "max", "--quiet", "--metrics-json", str(mp),
+                              str(duration_s), "--speed-factor", "max", "--quiet", "--metrics-json", str(mp),
                               "--hil-port", str(st.hil_port), "--can-port", str(st.can_port), *bp])
             autopilot = st.spawn([sys.executable, "-c", _WRAPPER, "autopilot", str(out_a), "--quiet",
                                   "--reconnect-timeout", "1", "--hil-port", str(st.hil_port), "--can-port",
                                   str(st.can_port), "--gcs-port", str(st.gcs_port),
                                   "--gcs-bind-port", str(st.gcs_bind_port), "--api-port", str(st.api_port),
                                   "--api-bind-port", str(st.api_bind_port), *bp])
-            wait(plant, 60 * args.duration + 60)
+            wait(plant, 60 * duration_s + 60)
             wait(autopilot, 60)
         link = json.loads(mp.read_text())["link"]
-        out = {"realtime_factor": link["realtime_factor"], "busy_poll_us": args.busy_poll_us,
-               "plant": json.loads(out_p.read_text()), "autopilot": json.loads(out_a.read_text())}
+        return {"realtime_factor": link["realtime_factor"], "busy_poll_us": busy_poll_us,
+                "plant": json.loads(out_p.read_text()), "autopilot": json.loads(out_a.read_text())}
+
+
+def print_table(out: dict) -> None:
+    for role in ("plant", "autopilot"):
+        print(f"\n{role} (per step: CPU us / wall us)")
+        for k, r in out[role]["pieces"].items():
+            print(f"  {k:40s} {r['cpu_us_per_step']:7.1f} {r['wall_us_per_step']:8.1f}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=8.0)
+    ap.add_argument("--busy-poll-us", type=int, default=0)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    out = profile(args.duration, args.busy_poll_us)
     if args.json:
         print(json.dumps(out))
         return 0
     print(f"lockstep case 3, {args.duration:g} s, busy poll {args.busy_poll_us} us: "
           f"{out['realtime_factor']:.2f}x real time")
-    for role in ("plant", "autopilot"):
-        print(f"\n{role} (per step: CPU us / wall us)")
-        for k, r in out[role]["pieces"].items():
-            print(f"  {k:40s} {r['cpu_us_per_step']:7.1f} {r['wall_us_per_step']:8.1f}")
+    print_table(out)
     return 0
 
 

@@ -1,10 +1,18 @@
-"""Two-process benchmark: the real plant and autopilot processes over the HIL link and the CAN bus.
+"""Two-process benchmark: the real plant and autopilot processes over the HIL link and the CAN bus, against
+the same flight in one process.
 
 python bench/two_process.py [--json] [--duration 20] [--free-run 60] [--busy-poll-us default,0]
+                            [--breakdown 8] [--repeat 1]
 
-1. Lockstep, --speed-factor max, case 3 for --duration s: real-time factor of the pair, once per
-   --busy-poll-us value (the first is the headline; 0 = always block; see --help).
-2. --no-lockstep at 1 kHz of wall clock (speed factor 1), case 3 for --free-run s, with the first
+1. In process: ``sitl.run.run_case("case3", detector=True)`` (the same plant core, the same flight core with
+   the same fault detector, no links) for --duration s: its real-time factor.
+2. Lockstep, --speed-factor max, case 3 for --duration s: real-time factor of the pair, once per
+   --busy-poll-us value (0 = always block; see --help), and the headline **ratio two-process / in-process**
+   of each (the in-process factor of the same round). --repeat N repeats 1-2 N times, alternating.
+3. Per-step breakdown (--breakdown S, 0 = skip): one more lockstep run of S s with timing wrappers around each
+   process's pieces (bench/step_profile.py: decode, detector, commander, controller, GCS endpoint, encode,
+   send, waiting), in CPU and wall microseconds per step. The wrappers cost ~2 us per call.
+4. --no-lockstep at 1 kHz of wall clock (speed factor 1), case 3 for --free-run s, with the first
    --busy-poll-us value: missed step deadlines (the six commands of a step not in before the next
    tick) and the step-start jitter.
 Ports are picked free on 127.0.0.1; both processes are stopped at the end.
@@ -12,14 +20,31 @@ Ports are picked free on 127.0.0.1; both processes are stopped at the end.
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
-import tempfile
-from pathlib import Path
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # before numpy: evtol/__init__.py
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from step_profile import print_table, profile  # noqa: E402
+
 from tests.procs import stack, wait  # noqa: E402
+
+
+def in_process(duration_s: float) -> dict:
+    """The same case in one process (run_case with the fault detector): real-time factor of its loop."""
+    from sitl.run import run_case
+
+    _, m = run_case("case3", detector=True, duration_s=duration_s)
+    return {"sim_s": m["sim_s"], "wall_s": m["wall_s"], "realtime_factor": m["realtime_factor"],
+            "recovered": m["recovered"], "rmse_sum": m["rmse"]["sum"]}
 
 
 def run(mode_args: list[str], duration: float, timeout: float, busy_poll: str) -> dict:
@@ -45,28 +70,55 @@ def main() -> int:
     ap.add_argument("--busy-poll-us", default="default,0",
                     help="comma-separated budgets for the lockstep runs: 'default' (each process's own), US (both), "
                     "or PLANT_US:AUTOPILOT_US; the first is the headline and the free run's")
+    ap.add_argument("--breakdown", type=float, default=8.0, help="seconds of the wrapped run (0: none)")
+    ap.add_argument("--repeat", type=int, default=1, help="rounds of in-process + lockstep runs")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     budgets = ["" if b == "default" else b for b in args.busy_poll_us.split(",")]
-    out = {}
-    for i, b in enumerate(budgets):
-        ls = run(["--speed-factor", "max"], args.duration, 30 * args.duration + 60, b)
-        res = {"busy_poll": b or "default", "plant_busy_poll": ls["link"].get("busy_poll"),
-               "sim_s": ls["link"]["sim_s"], "wall_s": ls["link"]["wall_s"],
-               "realtime_factor": ls["link"]["realtime_factor"], "recovered": ls["recovered"],
-               "rmse_sum": ls["rmse_sum"]}
-        out["lockstep" if i == 0 else f"lockstep_busy_poll_{b or 'default'}"] = res
+    in_process(0.3)  # numba and PIQP warm, the LPV families cached: not timed
+    rounds = []
+    for _ in range(max(1, args.repeat)):
+        rnd = {"in_process": in_process(args.duration)}
+        for b in budgets:
+            ls = run(["--speed-factor", "max"], args.duration, 30 * args.duration + 60, b)
+            rnd[f"lockstep_busy_poll_{b or 'default'}"] = {
+                "busy_poll": b or "default", "plant_busy_poll": ls["link"].get("busy_poll"),
+                "sim_s": ls["link"]["sim_s"], "wall_s": ls["link"]["wall_s"],
+                "realtime_factor": ls["link"]["realtime_factor"],
+                "ratio_to_in_process": ls["link"]["realtime_factor"] / rnd["in_process"]["realtime_factor"],
+                "recovered": ls["recovered"], "rmse_sum": ls["rmse_sum"]}
+        rounds.append(rnd)
+    out: dict = {"rounds": rounds, "ratio_to_in_process": {
+        f"busy_poll_{b or 'default'}": [r[f"lockstep_busy_poll_{b or 'default'}"]["ratio_to_in_process"]
+                                        for r in rounds] for b in budgets}}
+    out["lockstep"] = rounds[0][f"lockstep_busy_poll_{budgets[0] or 'default'}"]  # the headline variant
+    out["in_process"] = rounds[0]["in_process"]
+    if args.breakdown > 0:
+        b0 = budgets[0]
+        out["breakdown"] = profile(args.breakdown, int(b0.split(":")[-1]) if b0 else None)
     if args.free_run > 0:
         fr = run(["--no-lockstep", "--speed-factor", "1"], args.free_run, args.free_run + 120, budgets[0])
         link = fr["link"]
         out["free_run"] = {"sim_s": link["sim_s"], "steps": link["steps"], "deadline_misses": link["deadline_misses"],
                            "miss_fraction": link["deadline_misses"] / max(1, link["steps"]),
                            "commands_late": link["commands_late"], "jitter_us": link.get("jitter_us"),
+                           "response_us": link.get("response_us"), "gc": link.get("gc"),
                            "recovered": fr["recovered"]}
     if args.json:
         print(json.dumps(out))
-    else:
-        print(json.dumps(out, indent=1))
+        return 0
+    for i, r in enumerate(rounds):
+        ip = r["in_process"]
+        print(f"round {i + 1}: in process {ip['realtime_factor']:.2f}x real time")
+        for b in budgets:
+            ls = r[f"lockstep_busy_poll_{b or 'default'}"]
+            print(f"  two processes, busy poll {b or 'default'}: {ls['realtime_factor']:.2f}x real time, "
+                  f"ratio {ls['ratio_to_in_process']:.3f} (recovered {ls['recovered']}, rmse sum {ls['rmse_sum']:.5f})")
+    if "breakdown" in out:
+        print(f"\nbreakdown (wrapped run, {out['breakdown']['realtime_factor']:.2f}x real time):")
+        print_table(out["breakdown"])
+    if "free_run" in out:
+        print("\nfree run:", json.dumps(out["free_run"]))
     return 0
 
 

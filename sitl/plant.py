@@ -45,8 +45,9 @@ from pathlib import Path
 import numpy as np
 
 from evtol.airframe import AirframeError, load_airframe
-from evtol.cli import CliError, Parser, add_busy_poll_option, fraction, run_cli
+from evtol.cli import CliError, Parser, add_busy_poll_option, fraction, int_in, run_cli
 from evtol.messages import ELECTRICAL_EVERY, N_ROTORS, STEP_S, STEP_US
+from evtol.realtime import DeferredGc, GcPauses, Pacer, fine_timer_slack, quiet_gc
 from evtol.wire import hil
 from evtol.wire.busy_poll import PLANT_DEFAULT_BUDGET_S as DEFAULT_BUSY_POLL_S
 from evtol.wire.busy_poll import BusyPoll
@@ -84,6 +85,7 @@ class PlantCounters:
     injections: int = 0
     injection_log: list = field(default_factory=list)  # (t_s, motor, power or None for restore)
     jitter_us: list = field(default_factory=list)
+    response_us: list = field(default_factory=list)  # publish -> the step's six commands in (steps that had them)
 
 
 @dataclass(frozen=True)
@@ -104,6 +106,9 @@ class PlantOptions:
     can_token_file: Path | None = None
     #: Loss, duplication and delay of motor-bus frames (default: none).
     can_impairment: BusImpairment = field(default_factory=BusImpairment)
+    #: Paced runs: the last this-many seconds before each step's start are spun on the clock, not slept
+    #: (evtol.realtime.Pacer; a sleep overshoots by up to ~0.2 ms on this machine).
+    spin_s: float = 300e-6
 
 
 class PlantProcess:
@@ -150,6 +155,8 @@ class PlantProcess:
         self._soc_start = plant.battery.soc
         self._ph = self.af.hover_power_W
         self._hil_sensor_every = 0  # HIL_SENSOR every this many steps (0: not requested)
+        self._gc = GcPauses()  # every garbage collection in the loop, timed (evtol.realtime)
+        self._deferred_gc = DeferredGc()
 
     # ---- logging -------------------------------------------------------------------------------
     def log(self, text: str) -> None:
@@ -323,6 +330,14 @@ class PlantProcess:
         u = np.array([got[i] for i in range(1, 7)])
         return u
 
+    def _sort_late(self) -> None:
+        """Between two free-running steps: frames already in, sorted for the step to come (late ones of
+        the step just taken are counted)."""
+        frames = self.bus.recv_batch(0.0)
+        if frames:
+            k_next = self.plant.k
+            self._sort_commands(frames, k_next, self._pending.setdefault(k_next, {}))
+
     def _impair_down(self, k: int, frames: list) -> list:
         """The frames of step k's publish after loss, duplication and delay (delayed ones of earlier steps
         that are due come first). A step published again gets fresh draws (attempt + 1)."""
@@ -420,6 +435,10 @@ class PlantProcess:
         n_steps = math.inf if math.isinf(o.duration_s) else int(round(o.duration_s / STEP_S))
         if not self.wait_for_autopilot(o.connect_timeout_s):
             raise CliError(f"no autopilot connected within {o.connect_timeout_s:g} s")
+        quiet_gc()  # start-up's objects out of the collector's way (evtol.realtime)
+        self._gc.start()
+        self._deferred_gc.start()  # collections run while the autopilot computes, not inside a step
+        pacer = Pacer(o.spin_s)
         wall0 = time.perf_counter()
         sim0 = self.plant.t_s
         while self.plant.k < n_steps:
@@ -427,10 +446,15 @@ class PlantProcess:
                 self.log("autopilot did not come back; stopping")
                 break
             tick = time.perf_counter()
-            if not o.lockstep:
+            # Free-running, the wall clock starts after the first step: its first calls (tens of ms) would
+            # make the run begin late and every step catch up.
+            first_free = not o.lockstep and self.counters.steps == 0
+            if not o.lockstep and not first_free:
                 ideal = wall0 + (self.plant.t_s - sim0) / o.speed_factor
                 self.counters.jitter_us.append(1e6 * (tick - ideal))
             self.publish()
+            t_pub = time.perf_counter()
+            self._deferred_gc.collect_if_due()  # the step is out: the autopilot computes meanwhile
             if o.lockstep:
                 u = self.collect(None)
                 if u is None:
@@ -441,23 +465,23 @@ class PlantProcess:
                 if u is None:
                     self.counters.deadline_misses += 1
                     u = self._u_last
+                else:
+                    self.counters.response_us.append(1e6 * (time.perf_counter() - t_pub))
             self._u_last = u
             t_before, x_before = self.plant.t_s, self.plant.design_state()
             self.plant.step(u)
             self.record(t_before, x_before, u)
             self.counters.steps += 1
+            if first_free:
+                wall0, sim0 = time.perf_counter(), self.plant.t_s
             if o.lockstep and math.isfinite(o.speed_factor):
-                target = wall0 + (self.plant.t_s - sim0) / o.speed_factor
-                while (now := time.perf_counter()) < target:
-                    time.sleep(min(target - now, 0.002))
+                pacer.wait_until(wall0 + (self.plant.t_s - sim0) / o.speed_factor)
             elif not o.lockstep:
-                target = wall0 + (self.plant.t_s - sim0) / o.speed_factor
-                while (now := time.perf_counter()) < target:
-                    # late commands of the step just taken arrive here: counted, not silently dropped
-                    k_next = self.plant.k
-                    self._sort_commands(self.bus.recv_batch(0.0), k_next, self._pending.setdefault(k_next, {}))
-                    time.sleep(min(target - now, 0.0002))
+                # late commands of the step just taken arrive while it waits: counted, not silently dropped
+                pacer.wait_until(wall0 + (self.plant.t_s - sim0) / o.speed_factor, self._sort_late)
         wall = time.perf_counter() - wall0
+        self._deferred_gc.stop()
+        self._gc.stop()
         self.finish(wall)
         return 0
 
@@ -477,11 +501,16 @@ class PlantProcess:
             "busy_poll": {"budget_us": round(self.busy_poll.budget_s * 1e6), "hits": self.busy_poll.stats.hits,
                           "misses": self.busy_poll.stats.misses, "blocked": self.busy_poll.stats.blocked},
             "can": self.can_summary(),
+            "gc": self._gc.stats.as_dict(),
         }
         if c.jitter_us:
             j = np.abs(np.asarray(c.jitter_us))
             summary["jitter_us"] = {"median": float(np.median(j)), "p99": float(np.percentile(j, 99)),
                                     "max": float(j.max())}
+        if c.response_us:  # free run: how long the autopilot took to answer, on the steps it answered in time
+            r = np.asarray(c.response_us)
+            summary["response_us"] = {"median": float(np.median(r)), "p90": float(np.percentile(r, 90)),
+                                      "p99": float(np.percentile(r, 99)), "max": float(r.max())}
         self.log("done: " + json.dumps(summary))
         if self.opts.metrics_json is not None:
             m = self.metrics() if self._rec["t_s"] else {"case": self.case_name, "error": "no step was run"}
@@ -590,6 +619,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--connect-timeout", type=float, default=math.inf,
                     help="seconds to wait for the autopilot (default: as long as it takes, like PX4 SITL)")
     add_busy_poll_option(ap, DEFAULT_BUSY_POLL_S, "lockstep at --speed-factor max: poll for the commands")
+    ap.add_argument("--spin-us", type=int_in("--spin-us", 0, 999), default=300, metavar="US",
+                    help="paced runs: spin on the clock for the last US microseconds before each step instead of "
+                         "sleeping (default %(default)s; evtol.realtime)")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -636,13 +668,14 @@ def main(argv: list[str] | None = None) -> int:
         speed_factor=args.speed_factor if not (args.no_lockstep and math.isinf(args.speed_factor)) else 1.0,
         duration_s=math.inf if duration is None else duration, connect_timeout_s=args.connect_timeout,
         metrics_json=args.metrics_json, record=args.record, quiet=args.quiet, busy_poll_s=args.busy_poll_us * 1e-6,
-        can_token_file=args.can_token_file, can_impairment=impairment,
+        can_token_file=args.can_token_file, can_impairment=impairment, spin_s=args.spin_us * 1e-6,
     )
     try:
         proc = PlantProcess(NonlinearPlant(cfg), opts)
     except OSError as exc:
         raise CliError(f"cannot open the links: {exc}") from None
     proc.case_name = case_name
+    fine_timer_slack()
     try:
         return proc.run()
     finally:

@@ -138,7 +138,7 @@ def test_battery_levels_over_the_two_processes_reach_the_ground_station(tmp_path
             elif t == "BATTERY_STATUS":
                 bat = bat or m
             elif t == "SYS_STATUS":
-                sys_status = sys_status or m
+                sys_status = sys_status or (m if bat is not None else None)  # once the pack is known
             elif t == "HEARTBEAT" and m.get_srcComponent() == 1 and texts and any("critical" in x for x in texts):
                 disarmed = not (m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
         conn.close()

@@ -810,3 +810,25 @@ def test_can_logger_file_decodes_with_cantools_and_the_dbc(hub: TcpCanHub, tmp_p
         assert frame_.frame_id == 0x104
         decoded = db.decode_message(frame_.frame_id, frame_.data, decode_choices=False)
         assert decoded["Step"] == 1234 and abs(decoded["PropAccelCmd"] - 87.96) < 1e-4
+
+
+def test_parse_records_stops_at_a_mark_with_the_one_shared_error_and_builds_no_exception() -> None:
+    """The MARK after every step's frames: parse_records returns the frames before it and the shared
+    CONTROL_AHEAD (never raised, so no traceback is made per step); a bad header still gets its own error."""
+    import gc
+
+    from evtol.wire.can_tcp.record import CONTROL_AHEAD, is_control, pack_mark
+
+    msgs = [can.Message(arbitration_id=0x100 + i, data=bytes([i] * 8), is_extended_id=False) for i in range(6)]
+    blob = pack_records(msgs) + pack_mark(7)
+    gc.collect()
+    before = sum(1 for o in gc.get_objects() if type(o).__name__ == "traceback")
+    for _ in range(50):
+        got, used, error = parse_records(blob)
+    after = sum(1 for o in gc.get_objects() if type(o).__name__ == "traceback")
+    assert len(got) == 6 and error is CONTROL_AHEAD and is_control(blob, used)
+    assert after <= before
+    bad = bytearray(pack_records(msgs[:1]))
+    bad[0] ^= 0xFF
+    _got, _used, error2 = parse_records(bytes(bad))
+    assert error2 is not CONTROL_AHEAD and "magic" in str(error2)

@@ -102,3 +102,58 @@ class BusyPoll:
         else:
             self.stats.blocked += 1
         return block(timeout_s)
+
+
+#: Paced steps: start polling this long before the next step is due (ArrivalClock).
+DEFAULT_LEAD_S = 200e-6
+
+
+class ArrivalClock:
+    """When the peer's steps come at a steady wall-clock period (a plant paced at ``--speed-factor 1``), the
+    time until polling should start for the next one: block until ``lead_s`` before it is due, then poll.
+
+    Why: paced, a step is ~1 ms away after this process has answered the last one, longer than the polling
+    budget, so ``BusyPoll`` would block and every step would start with a wake-up from a halted core (on this
+    machine 100 us and more, and the first microseconds after it run slowly). Blocking until just before the
+    step is due and polling the rest takes the wake-up out of the step at the cost of ``lead_s`` of polling.
+
+    ``arrived(t)`` after each step that came (clock time ``t``); ``block_for(now)``: seconds to block first
+    (0: poll at once). The period is an exponential average (weight ``ALPHA``) of the gaps between arrivals;
+    it is used only while the gaps are steady (mean absolute deviation under a quarter of the period) and the
+    period is longer than twice the lead. As fast as possible (lockstep, ``--speed-factor max``) the next
+    step is never far enough ahead, so nothing changes there.
+    """
+
+    def __init__(self, lead_s: float = DEFAULT_LEAD_S, min_block_s: float = 100e-6) -> None:
+        if not (0.0 <= lead_s < 0.1) or not (0.0 <= min_block_s < 0.1):
+            raise ValueError(f"lead_s and min_block_s must be in [0, 0.1) s, got {lead_s!r}, {min_block_s!r}")
+        self.lead_s = float(lead_s)
+        self.min_block_s = float(min_block_s)
+        self.period_s: float | None = None
+        self.deviation_s = 0.0
+        self._last: float | None = None
+
+    def arrived(self, t: float) -> None:
+        last, self._last = self._last, t
+        if last is None:
+            return
+        gap = t - last
+        if not (0.0 < gap < 0.1):  # a pause, a reconnect: start over
+            self.period_s, self.deviation_s = None, 0.0
+            return
+        if self.period_s is None:
+            self.period_s = gap
+            return
+        self.deviation_s += ALPHA * (abs(gap - self.period_s) - self.deviation_s)
+        self.period_s += ALPHA * (gap - self.period_s)
+
+    @property
+    def steady(self) -> bool:
+        p = self.period_s
+        return p is not None and p > 2.0 * self.lead_s and self.deviation_s < 0.25 * p
+
+    def block_for(self, now: float) -> float:
+        if self._last is None or not self.steady:
+            return 0.0
+        t = self._last + self.period_s - self.lead_s - now
+        return t if t >= self.min_block_s else 0.0

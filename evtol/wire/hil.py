@@ -33,6 +33,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from evtol.realtime import fine_selector
+
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
@@ -85,7 +87,7 @@ class MavStream:
         self.mav.robust_parsing = True
         self.stats = LinkStats()
         self._last_seq: dict[tuple[int, int], int] = {}
-        self._sel = selectors.DefaultSelector()
+        self._sel = fine_selector()  # sub-millisecond timeouts (evtol.realtime)
         self._sel.register(sock, selectors.EVENT_READ)
         self.closed = False
         self._held: list = []  # messages read during the handshake, returned by the next poll

@@ -31,6 +31,7 @@ from typing import Any
 
 import can
 
+from evtol.realtime import fine_selector
 from evtol.wire.can_tcp.channel import _RECV_CHUNK, DEFAULT_CHANNEL, parse_channel
 from evtol.wire.can_tcp.record import (
     CONTROL_AUTH,
@@ -123,7 +124,7 @@ class TcpCanBus(can.BusABC):
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         sock.setblocking(False)
         self._sock: socket.socket | None = sock
-        self._sel = selectors.DefaultSelector()
+        self._sel = fine_selector()  # sub-millisecond timeouts (evtol.realtime)
         self._sel.register(sock, selectors.EVENT_READ)
         self._in = bytearray()
         self._out = bytearray()

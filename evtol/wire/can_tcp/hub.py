@@ -41,6 +41,7 @@ from typing import Any
 
 import can
 
+from evtol.realtime import fine_selector
 from evtol.wire.can_tcp.channel import _RECV_CHUNK, DEFAULT_HOST, DEFAULT_PORT, _loopback_host
 from evtol.wire.can_tcp.record import (
     CONTROL_AUTH,
@@ -166,7 +167,7 @@ class TcpCanHub:
         self._local: collections.deque[can.Message] = collections.deque()  # parsed once, on arrival
         self._local_bus: HubLocalBus | None = None
         self._dirty: set[int] = set()
-        self._sel = selectors.DefaultSelector()
+        self._sel = fine_selector()  # sub-millisecond timeouts (evtol.realtime)
         self._listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         try:
             self._listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)

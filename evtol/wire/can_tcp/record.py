@@ -264,7 +264,8 @@ def parse_records(
     """Every complete record at the start of ``buf`` as can.Message: (messages, bytes used, error).
 
     Scanning stops at the first incomplete record, or at the first bad header, which is returned
-    as ``error`` (the messages before it are good and returned).
+    as ``error`` (the messages before it are good and returned); a control record there gives the shared
+    ``CONTROL_AHEAD`` (``is_control`` tells it apart as before).
     """
     out: list[can.Message] = []
     pos, end = 0, len(buf)
@@ -273,6 +274,8 @@ def parse_records(
         magic, fl_n, arb, ts = unpack(buf, pos)
         kind = kinds.get(fl_n) if magic == magic_ok else None
         if kind is None or arb > kind[1] or ts - ts != 0.0:
+            if buf[pos : pos + 2] == CONTROL_MAGIC:  # a MARK after every step's frames: no exception built
+                return out, pos, CONTROL_AHEAD
             return out, pos, _header_error(buf, pos)
         size, _max, dlc, ext, remote, err, fd, brs, esi = kind
         if end - pos < size:
@@ -285,6 +288,10 @@ def parse_records(
 
 # ---- control records (hub <-> client, never CAN frames) ------------------------------------------
 CONTROL_MAGIC: Final = b"\xca\xc1"
+#: ``parse_records``' error when it stops at a control record (not a CAN frame; ``parse_control`` reads it).
+#: One instance, never raised: a MARK follows every step's frames, and an exception with its traceback per
+#: step was the largest source of garbage-collector work in the autopilot (docs/performance.md).
+CONTROL_AHEAD: Final = MalformedRecordError("a control record, not a CAN frame")
 CONTROL_AUTH: Final = 1  # client -> hub: the commander token (data, 0..64 bytes)
 CONTROL_ROLE: Final = 2  # hub -> client: (granted 0/1, reason code)
 CONTROL_MARK: Final = 3  # hub owner -> authenticated clients: u64 step, sent after that step's frames
