@@ -419,7 +419,9 @@ class PlantProcess:
 
     def record(self, t_s: float, x: np.ndarray, u: np.ndarray) -> None:
         """Log the step just taken: its start time and state x (18,), the command u (6,), the true
-        u_max (6,) and the motor power in % of hover at its start (from what the ESCs applied)."""
+        u_max (6,) and the motor power in % of hover at its start (from what the ESCs applied). ``run``
+        calls it after the next step's publish (which reads the plant and changes nothing), so that the
+        logging is off the critical path: the autopilot is computing meanwhile."""
         n, u_max, u_applied = self.plant.applied()
         r = self._rec
         r["t_s"].append(t_s)
@@ -441,6 +443,7 @@ class PlantProcess:
         pacer = Pacer(o.spin_s)
         wall0 = time.perf_counter()
         sim0 = self.plant.t_s
+        pending = None  # (t_s, x, u) of the step just taken, recorded once the next step is published
         while self.plant.k < n_steps:
             if self.link is None and not self.wait_for_autopilot(o.connect_timeout_s):
                 self.log("autopilot did not come back; stopping")
@@ -454,7 +457,10 @@ class PlantProcess:
                 self.counters.jitter_us.append(1e6 * (tick - ideal))
             self.publish()
             t_pub = time.perf_counter()
-            self._deferred_gc.collect_if_due()  # the step is out: the autopilot computes meanwhile
+            if pending is not None:  # the step is out, the autopilot computes meanwhile: log the last one
+                self.record(*pending)
+                pending = None
+            self._deferred_gc.collect_if_due()
             if o.lockstep:
                 u = self.collect(None)
                 if u is None:
@@ -470,7 +476,7 @@ class PlantProcess:
             self._u_last = u
             t_before, x_before = self.plant.t_s, self.plant.design_state()
             self.plant.step(u)
-            self.record(t_before, x_before, u)
+            pending = (t_before, x_before, u)
             self.counters.steps += 1
             if first_free:
                 wall0, sim0 = time.perf_counter(), self.plant.t_s
@@ -479,6 +485,8 @@ class PlantProcess:
             elif not o.lockstep:
                 # late commands of the step just taken arrive while it waits: counted, not silently dropped
                 pacer.wait_until(wall0 + (self.plant.t_s - sim0) / o.speed_factor, self._sort_late)
+        if pending is not None:
+            self.record(*pending)
         wall = time.perf_counter() - wall0
         self._deferred_gc.stop()
         self._gc.stop()
