@@ -31,8 +31,10 @@ Modules (split as PX4 splits its mavlink module):
 - ``signing``: the key and its file, what may stay unsigned, pymavlink's signing with a fix, SETUP_SIGNING.
 - ``cli``: the ground-station options of ``python -m autopilot`` and the remote-bind policy.
 - ``config``: ``GcsConfig`` (validated settings) and ``GcsStats`` (the counters).
-- ``endpoint``: ``GcsEndpoint``: poll loop, receiver and dispatch table, sequence tracking, stream
-  scheduling and the stream commands (message intervals, REQUEST_MESSAGE).
+- ``endpoint``: ``GcsEndpoint``: poll loop, receiver and dispatch table, sequence tracking and the stream
+  commands (message intervals, REQUEST_MESSAGE).
+- ``stream_schedule``: ``StreamScheduler``: which stream is due on which destination, the telemetry
+  snapshot of the poll, the heartbeat on a state change, building and sending the due streams.
 - ``param_protocol``: PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET, PARAM_VALUE batching.
 - ``command_protocol``: COMMAND_LONG / COMMAND_INT / SET_MODE, the vehicle commands, ACKs, pending commands.
 - ``mission_ftp``: the empty mission protocol and the FTP NAK.

@@ -1,4 +1,4 @@
-"""``GcsEndpoint``: the links, the poll loop, the receiver and its dispatch table, the stream scheduler.
+"""``GcsEndpoint``: the links, the poll loop, the receiver and its dispatch table, the stream commands.
 
 Inputs: UDP datagrams (``UdpLink``); ``VehicleTelemetry`` snapshots from the ``VehicleAPI``; the
 ``ParamStore``; the sim time ``now_s`` passed to ``poll``.
@@ -14,11 +14,12 @@ are due at their rates in sim time. The streams run on sim time; how long a grou
 injected wall clock, so a test drives all three.
 
 The handlers live with their protocol: ``param_protocol.ParamProtocol``,
-``command_protocol.CommandProtocol`` and ``mission_ftp.MissionFtp``; the stream messages are built by
-the pure builders of ``streams``; STATUSTEXT is encoded by ``statustext``. What stays here is what
-needs the endpoint's own state: the links, the clock, the telemetry snapshot of the poll, the stream
-schedule of each link, and the commands about the streams (MAV_CMD_SET/GET_MESSAGE_INTERVAL,
-MAV_CMD_REQUEST_MESSAGE).
+``command_protocol.CommandProtocol`` and ``mission_ftp.MissionFtp``; which stream is due on which
+destination, the telemetry snapshot of the poll and the sending of the streams are
+``stream_schedule.StreamScheduler``'s (the endpoint owns one and drives it from ``poll``); the stream
+messages are built by the pure builders of ``streams``; STATUSTEXT is encoded by ``statustext``. What
+stays here is what needs the endpoint's own state: the links, the clocks, the receiver, control and
+signing, and the commands about the streams (MAV_CMD_SET/GET_MESSAGE_INTERVAL, MAV_CMD_REQUEST_MESSAGE).
 """
 
 from __future__ import annotations
@@ -46,16 +47,15 @@ from autopilot.gcs.mission_ftp import MissionFtp
 from autopilot.gcs.param_protocol import ParamProtocol, param_value_message
 from autopilot.gcs.peers import ControlArbiter, Destination, PeerId, RateLimiter
 from autopilot.gcs.signing import SetupAction, SigningKey, setup_signing_action, signing_timestamp
-from autopilot.gcs.statustext import StateChangeReporter, StatustextEncoder
-from autopilot.gcs.streams import STREAM_RATE_PARAMS, STREAMS, StreamDef, StreamInputs, heartbeat
+from autopilot.gcs.statustext import StatustextEncoder
+from autopilot.gcs.stream_schedule import StreamScheduler
+from autopilot.gcs.streams import STREAM_RATE_PARAMS, heartbeat
 from autopilot.params import ParamStore
-from autopilot.vehicle_api import CommandOutcome, VehicleAPI, VehicleTelemetry
+from autopilot.vehicle_api import CommandOutcome, VehicleAPI
 
 _log = logging.getLogger("autopilot.gcs")
 
 _MAX_INTERVAL_US = 2**31 - 1  # MESSAGE_INTERVAL.interval_us is an int32
-_RETRY_EMPTY_US = 100_000  # a stream that built nothing is asked again after 0.1 s of simulated time
-_STATUS_POLL_US = 20_000  # telemetry is read at least every 20 ms sim time to report state changes
 #: Messages a ground station asks for on connecting that this vehicle does not serve (ids: pymavlink 2.4.50
 #: has no definitions for them): PROTOCOL_VERSION 300, COMPONENT_INFORMATION 395, COMPONENT_METADATA 397.
 _NOT_SERVED = frozenset((300, 395, 397))
@@ -115,23 +115,17 @@ class GcsEndpoint:
         self._refused_logged = 0
         self._arbiter = ControlArbiter(self._cfg.control_timeout_s)
         self._limiter = RateLimiter(self._cfg.refusal_texts_per_s, self._cfg.refusal_text_burst)
-        self._now_us = 0
+        self._now_us = 0  # sim time of the current poll, us
         self._started = False
-        self._telemetry: VehicleTelemetry | None = None  # the last good snapshot
-        self._heartbeat_key: tuple | None = None  # (armed, mode, system state) of the last snapshot streamed
-        self._last_telemetry_us: int | None = None
-        self._earliest_due_us: float | None = None  # no stream is due before this sim time (None: rescan)
-        self._telemetry_ok = False
         self._last_seq: dict[tuple[str, int, int], int] = {}
         self._statustext_encoder = StatustextEncoder()
-        self._reporter = StateChangeReporter()
-        self._esc_count = 0
-        self._streams: dict[int, StreamDef] = {s.msg_id: s for s in STREAMS}
+        self._schedule = StreamScheduler(self._links, vehicle, params, self._cfg, self._stats, self.statustext,
+                                         self._handler_error, wall_clock=self._wall)
         self._param_protocol = ParamProtocol(params, self._cfg, self._stats, self.refusal, self.send,
                                              gate=self.request_control)
         self._commands = CommandProtocol(
             vehicle, params, self._cfg, self._stats, self._links, self.statustext, self._handler_error,
-            clock=lambda: self._now_us, telemetry=lambda: self._telemetry,
+            clock=lambda: self._now_us, telemetry=lambda: self._schedule.telemetry,
             refusal=self.refusal, gate=self.request_control,
         )
         self._commands.register(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, self._cmd_set_message_interval)
@@ -157,7 +151,7 @@ class GcsEndpoint:
             "CHANGE_OPERATOR_CONTROL": self._on_change_operator_control,
             "SETUP_SIGNING": self._on_setup_signing,
         }
-        params.subscribe(self._on_param_changed)
+        params.subscribe(self._schedule.on_param_changed)
 
     # ------------------------------------------------------------------ public API
     @property
@@ -201,13 +195,13 @@ class GcsEndpoint:
     def message_interval_us(self, link: str, msg_id: int, addr: tuple[str, int] | None = None) -> int:
         """Effective interval of stream ``msg_id`` to ``addr`` on ``link`` (default: the ground station heard
         from last, else the default remote): > 0 us, -1 disabled, 0 not a stream."""
-        if msg_id not in self._streams:
+        if not self._schedule.is_stream(msg_id):
             return 0
         lk = self._links[link]
         dest = lk.peers.current() if addr is None else lk.peers.get(addr)
         if dest is None:
             return 0
-        iv = self._interval_us(dest, msg_id)
+        iv = self._schedule.interval_us(dest, msg_id)
         return -1 if iv is None else iv
 
     def pending_tokens(self) -> tuple[Hashable, ...]:
@@ -277,12 +271,8 @@ class GcsEndpoint:
         now_us = int(round(now_s * 1e6))
         if self._started and now_us < self._now_us:
             self._stats.time_resets += 1
-            for lk in self._links.values():
-                for dest in lk.peers.destinations():
-                    dest.next_due_us.clear()
+            self._schedule.reset_time()
             self._commands.restart_timeouts(now_us)
-            self._last_telemetry_us = None
-            self._earliest_due_us = None
         self._now_us = now_us
         self._started = True
         self._mono = mono = self._clock()
@@ -302,10 +292,10 @@ class GcsEndpoint:
                 before = lk.peers.peer_count
                 lk.peers.expire(mono, lambda a, lk=lk: pinned(lk.name, a))
                 if lk.peers.peer_count != before:
-                    self._earliest_due_us = None
+                    self._schedule.invalidate()
         self._commands.expire(self._now_us)
         self._param_protocol.send_batches()
-        self._send_streams()
+        self._schedule.send_due(self._now_us)
 
     # ------------------------------------------------------------------ receive and dispatch
     def _targets(self, link: str | None) -> list[UdpLink]:
@@ -326,7 +316,7 @@ class GcsEndpoint:
                          "%s:%d", lk.name, n, addr[0], addr[1])
 
     def _handle_datagram(self, lk: UdpLink, data: bytes, addr: tuple[str, int]) -> None:
-        self._earliest_due_us = None  # whatever it carries may change stream rates or intervals
+        self._schedule.invalidate()  # whatever it carries may change stream rates or intervals
         try:
             msgs = lk.mav.parse_buffer(data) or []
         except Exception as exc:  # noqa: BLE001 - a parser failure must not kill the link
@@ -372,7 +362,7 @@ class GcsEndpoint:
             self._stats.peers_evicted += lk.peers.evictions - evicted
             self._arbiter.heard((lk.name, addr[0], addr[1]), self._mono)
             if lk.peers.peer_count != before:
-                self._earliest_due_us = None
+                self._schedule.invalidate()
         else:
             dest = lk.peers.get(addr)  # an allowed unsigned message (HEARTBEAT): heard, not a new peer
             if dest is None:
@@ -409,129 +399,10 @@ class GcsEndpoint:
         if gap:
             self._stats.seq_gaps[key[1]] = self._stats.seq_gaps.get(key[1], 0) + gap
 
-    # ------------------------------------------------------------------ stream scheduling
-    def _on_param_changed(self, name: str, value: float) -> None:
-        if name in STREAM_RATE_PARAMS:
-            for lk in self._links.values():
-                for dest in lk.peers.destinations():
-                    for msg_id, s in self._streams.items():
-                        if s.rate_param == name:
-                            dest.next_due_us.pop(msg_id, None)
-            self._earliest_due_us = None
-
-    def _interval_us(self, lk: Destination | Sender, msg_id: int) -> int | None:
-        """Interval of a stream to one destination in us, None if disabled."""
-        override = lk.interval_override_us.get(msg_id)
-        if override is not None:
-            return None if override < 0 else override
-        s = self._streams[msg_id]
-        hz = s.fixed_hz if s.rate_param is None else float(self._params.get(s.rate_param))
-        if not hz > 0.0:
-            return None
-        return max(1, int(round(1e6 / hz)))
-
-    def _fetch_telemetry(self) -> VehicleTelemetry | None:
-        """A fresh snapshot (at most one vehicle call per poll), or None if the vehicle failed to
-        give one now (counted; the last good snapshot stays in ``self._telemetry`` for HEARTBEAT)."""
-        if self._last_telemetry_us == self._now_us:
-            return self._telemetry if self._telemetry_ok else None
-        self._last_telemetry_us = self._now_us
-        try:
-            tel = self._vehicle.telemetry()
-            if not isinstance(tel, VehicleTelemetry):
-                raise TypeError(f"vehicle.telemetry() returned {type(tel).__name__}")
-        except Exception as exc:  # noqa: BLE001 - keep the link (and heartbeat) alive
-            self._stats.telemetry_errors += 1
-            self._handler_error("telemetry", exc)
-            self._telemetry_ok = False
-            return None
-        self._telemetry_ok = True
-        self._telemetry = tel
-        if self._cfg.auto_statustext:
-            for severity, text in self._reporter.update(tel):
-                self.statustext(severity, text)
-        return tel
-
-    def _build_stream(self, msg_id: int, tel: VehicleTelemetry) -> list:
-        """The messages of stream ``msg_id`` now; a stream that counts ESC messages takes the next count."""
-        s = self._streams[msg_id]
-        count = (self._esc_count + 1) & 0xFFFF if s.counts_esc else self._esc_count
-        inputs = StreamInputs(self._stats.rx_messages, sum(self._stats.seq_gaps.values()), self._stats.rx_bad_data,
-                              count, int(self._wall() * 1e6))
-        msgs = s.build(tel, self._now_us, inputs)
-        self._esc_count = count
-        return msgs
-
-    def _send_streams(self) -> None:
-        now = self._now_us
-        if self._earliest_due_us is not None and now < self._earliest_due_us:
-            return  # nothing due (the common poll): skip the scan of every stream on every link
-        due: list[tuple[Destination, int]] = []
-        earliest = math.inf
-        for lk in (d for link in self._links.values() for d in link.peers.destinations()):
-            for msg_id in self._streams:
-                interval = self._interval_us(lk, msg_id)
-                if interval is None:
-                    continue
-                nxt = lk.next_due_us.get(msg_id)
-                if nxt is None:
-                    # Streams start together and stay in phase: the telemetry snapshot they share is taken
-                    # once per poll that has anything due, so in-phase streams cost one snapshot per period.
-                    nxt = now
-                    lk.next_due_us[msg_id] = nxt
-                if now >= nxt:
-                    due.append((lk, msg_id))
-                    nxt += interval
-                    nxt = nxt if nxt > now else now + interval
-                    lk.next_due_us[msg_id] = nxt
-                earliest = min(earliest, nxt)
-        stale = self._last_telemetry_us is None or now - self._last_telemetry_us >= _STATUS_POLL_US
-        if self._cfg.auto_statustext:
-            earliest = min(earliest, now + _STATUS_POLL_US if stale else self._last_telemetry_us + _STATUS_POLL_US)
-        # Valid until something changes the schedule: a datagram (rates, intervals, commands) or a time reset.
-        self._earliest_due_us = earliest
-        if not due and not (self._cfg.auto_statustext and stale):
-            return
-        tel = self._fetch_telemetry()
-        if tel is not None:
-            # A HEARTBEAT at once when what it says changes (armed, mode, system state: a failsafe, an arming),
-            # besides the 1 Hz ones, so that a ground station sees a failsafe within a poll, not a second later.
-            key = (tel.armed, tel.flight_mode, tel.system_status)
-            if self._heartbeat_key is not None and key != self._heartbeat_key:
-                hb = mavlink.MAVLINK_MSG_ID_HEARTBEAT
-                queued = {id(lk) for lk, m in due if m == hb}
-                due.extend((lk, hb) for link in self._links.values() for lk in link.peers.destinations()
-                           if id(lk) not in queued and self._interval_us(lk, hb) is not None)
-                self._stats.heartbeats_on_change += 1
-            self._heartbeat_key = key
-        built: dict[int, list] = {}
-        for lk, msg_id in due:
-            if msg_id not in built:
-                if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
-                    built[msg_id] = heartbeat(self._telemetry, now)
-                elif tel is None:
-                    built[msg_id] = []
-                else:
-                    try:
-                        built[msg_id] = self._build_stream(msg_id, tel)
-                    except Exception as exc:  # noqa: BLE001 - a bad value in one stream must not stop the others
-                        self._handler_error(f"stream {msg_id}", exc)
-                        built[msg_id] = []
-            if not built[msg_id] and msg_id != mavlink.MAVLINK_MSG_ID_HEARTBEAT and tel is not None:
-                # Nothing to say yet (BATTERY_STATUS before the first supply report): ask again soon rather
-                # than a whole period later, so a client hears the pack within _RETRY_EMPTY_US of it being known
-                # (MAVSDK reads the battery off SYS_STATUS until the first BATTERY_STATUS).
-                retry = now + _RETRY_EMPTY_US
-                if retry < lk.next_due_us.get(msg_id, retry):
-                    lk.next_due_us[msg_id] = retry
-                    self._earliest_due_us = min(self._earliest_due_us, retry)
-            for msg in built[msg_id]:
-                lk.mav.send(msg)
-
     # ------------------------------------------------------------------ commands about the streams
     def _cmd_set_message_interval(self, lk: Sender, cmd: Command) -> CommandReply:
         msg_id = as_int(cmd.p[0])
-        if msg_id not in self._streams:
+        if not self._schedule.is_stream(msg_id):
             return final(mavlink.MAV_RESULT_DENIED, f"set message interval: message {cmd.p[0]:g} is not a stream")
         interval = cmd.p[1]
         if as_int(interval) == -1:
@@ -549,10 +420,10 @@ class GcsEndpoint:
         msg_id = as_int(cmd.p[0])
         if msg_id is None or not 0 <= msg_id < 2**24:
             return final(mavlink.MAV_RESULT_DENIED, f"get message interval: bad message id {cmd.p[0]:g}")
-        if msg_id not in self._streams:
+        if not self._schedule.is_stream(msg_id):
             interval = 0
         else:
-            iv = self._interval_us(lk, msg_id)
+            iv = self._schedule.interval_us(lk, msg_id)
             interval = -1 if iv is None else iv
         return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), [mavlink.MAVLink_message_interval_message(msg_id, interval)]
 
@@ -566,12 +437,12 @@ class GcsEndpoint:
                 return final(mavlink.MAV_RESULT_DENIED, f"request message: no parameter index {cmd.p[1]:g}")
             return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), [param_value_message(self._params, index)]
         if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
-            return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), heartbeat(self._telemetry, self._now_us)
-        if msg_id in self._streams:
-            tel = self._fetch_telemetry()
+            return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), heartbeat(self._schedule.telemetry, self._now_us)
+        if self._schedule.is_stream(msg_id):
+            tel = self._schedule.fetch_telemetry(self._now_us)
             if tel is None:
                 return final(mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "request message: no telemetry now")
-            built = self._build_stream(msg_id, tel)
+            built = self._schedule.build(msg_id, tel, self._now_us)
             if not built:  # a stream with nothing to say yet (BATTERY_STATUS before the first supply report)
                 return final(mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
             return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), built
@@ -630,8 +501,9 @@ class GcsEndpoint:
         if zero and self._signing_key is None:
             return  # "signing off" to a vehicle that does not sign: nothing to do, nobody to refuse
         allowed = self.request_control(lk)
-        self._fetch_telemetry()
-        armed = self._telemetry is not None and self._telemetry.armed  # the last good snapshot if none now
+        self._schedule.fetch_telemetry(self._now_us)
+        tel = self._schedule.telemetry  # the last good snapshot if none now
+        armed = tel is not None and tel.armed
         action, text = setup_signing_action(self._signing_key, secret, armed, self._cfg.remote_bound, allowed)
         if not allowed:
             return  # request_control has told the sender

@@ -4,8 +4,8 @@ Every builder is ``build(tel, now_us, inputs) -> list`` of pymavlink message obj
 ``VehicleTelemetry`` snapshot (None only for HEARTBEAT, before the first one), ``now_us`` the sim time,
 ``inputs`` the few values a builder needs from the endpoint rather than from the vehicle
 (``StreamInputs``: receive counters for SYS_STATUS, the ESC telemetry counter). Nothing here holds
-state, reads a clock or sends: the endpoint schedules the streams of ``STREAMS`` at their rates on
-each link and sends what the builders return.
+state, reads a clock or sends: ``stream_schedule.StreamScheduler`` schedules the streams of ``STREAMS``
+at their rates on each destination of each link and sends what the builders return.
 
 Rates: HEARTBEAT and SYSTEM_TIME at a fixed 1 Hz; every other stream at the rate of its ``GCS_RATE_*`` parameter
 (``STREAM_RATE_PARAMS``; 0 disables), overridable per link by MAV_CMD_SET_MESSAGE_INTERVAL.
