@@ -16,10 +16,11 @@ Modules (every public name is re-exported here; import from ``evtol.wire.can_tcp
   drops that connection (a byte stream cannot be resynchronised reliably); the client raises
   ``can.CanOperationError``.
 - ``channel``: loopback-only addresses, the default port 4561 and channel parsing.
-- ``hub``: ``TcpCanHub`` and its local endpoint ``HubLocalBus``. The hub has no thread: the plant
-  drives it with ``hub.poll(timeout_s)``, or implicitly through ``local_bus().recv(timeout)``.
-  Sends are non-blocking; a participant whose unsent backlog exceeds ``max_backlog_bytes`` is
-  dropped and counted, never waited for.
+- ``hub``: ``TcpCanHub`` and its ``HubStats``. The hub has no thread: the plant drives it with
+  ``hub.poll(timeout_s)``, or implicitly through ``local_bus().recv(timeout)``. Sends are
+  non-blocking; a participant whose unsent backlog exceeds ``max_backlog_bytes`` is dropped and
+  counted, never waited for.
+- ``local_bus``: ``HubLocalBus``, the hub owner's participant as a python-can bus (``hub.local_bus()``).
 - ``client``: ``TcpCanBus``, the python-can interface ``evtol_tcp``.
 - ``token``: the commander token of a guarded hub: its default file per CAN port, written 0600 by the
   plant, read by the autopilot (``TcpCanBus(token_file=...)``). Everyone else is read-only.
@@ -27,7 +28,8 @@ Modules (every public name is re-exported here; import from ``evtol.wire.can_tcp
 
 from evtol.wire.can_tcp.channel import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, parse_channel
 from evtol.wire.can_tcp.client import ClientStats, TcpCanBus
-from evtol.wire.can_tcp.hub import HubLocalBus, HubStats, TcpCanHub
+from evtol.wire.can_tcp.hub import HubStats, TcpCanHub
+from evtol.wire.can_tcp.local_bus import HubLocalBus
 from evtol.wire.can_tcp.record import (
     CONTROL_AUTH,
     CONTROL_MAGIC,

@@ -1,9 +1,9 @@
-"""The bus hub the plant owns: ``TcpCanHub`` on TCP loopback and its local endpoint ``HubLocalBus``.
+"""The bus hub the plant owns: ``TcpCanHub`` on TCP loopback.
 
 ``TcpCanHub`` (in the plant process) listens on 127.0.0.1:4561 and gives every frame any
 participant sends to every OTHER participant, in order per sender. The plant itself is a
-participant without a socket (``hub.local_bus()``, a python-can bus). Other processes attach with
-``TcpCanBus`` (``evtol.wire.can_tcp.client``).
+participant without a socket (``hub.local_bus()``, a python-can bus: ``HubLocalBus`` in
+``evtol.wire.can_tcp.local_bus``). Other processes attach with ``TcpCanBus`` (``evtol.wire.can_tcp.client``).
 
 Timing: the hub has no thread. The plant drives it with ``hub.poll(timeout_s)`` (selectors), or
 implicitly through ``local_bus().recv(timeout)``, which polls until a frame arrives or the timeout
@@ -43,6 +43,7 @@ import can
 
 from evtol.realtime import fine_selector
 from evtol.wire.can_tcp.channel import _RECV_CHUNK, DEFAULT_HOST, DEFAULT_PORT, _loopback_host
+from evtol.wire.can_tcp.local_bus import HubLocalBus
 from evtol.wire.can_tcp.record import (
     CONTROL_AUTH,
     CONTROL_ROLE,
@@ -586,54 +587,3 @@ class TcpCanHub:
         except (KeyError, ValueError, OSError):
             pass
         c.sock.close()
-
-
-class HubLocalBus(can.BusABC):
-    """The hub owner's participant as a python-can bus (``TcpCanHub.local_bus()``).
-
-    ``recv(timeout)`` drives the hub (``poll``) until a frame arrives or the timeout passes, so the
-    plant's loop stays the only clock. ``send`` is non-blocking. ``shutdown`` does not close the hub.
-    """
-
-    _can_protocol = can.CanProtocol.CAN_FD
-
-    def __init__(self, hub: TcpCanHub, **kwargs: Any) -> None:
-        self._hub = hub
-        self.channel_info = f"evtol_tcp hub local endpoint {hub.channel}"
-        super().__init__(channel=hub.channel, **kwargs)
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if self._is_shutdown:
-            raise can.CanOperationError("local bus is shut down")
-        try:
-            self._hub.send_local(msg)
-        except ValueError as exc:
-            raise can.CanOperationError(f"cannot send {msg!r}: {exc}") from None
-
-    def send_batch(self, msgs: Iterable[can.Message], timeout: float | None = None,
-                   mark: int | None = None) -> None:
-        """Send several frames with one write per client (fast path; same order as ``msgs``);
-        ``mark``: then a MARK record for that step to the authenticated clients (``TcpCanHub.send_local_many``)."""
-        if self._is_shutdown:
-            raise can.CanOperationError("local bus is shut down")
-        try:
-            self._hub.send_local_many(msgs, mark)
-        except ValueError as exc:
-            raise can.CanOperationError(f"cannot send batch: {exc}") from None
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        if self._is_shutdown:
-            raise can.CanOperationError("local bus is shut down")
-        return self._hub.recv_local(timeout), False
-
-    def recv_batch(self, timeout: float | None = None) -> list[can.Message]:
-        """Every frame queued now, polling the hub up to ``timeout`` for the first (fast path).
-
-        Returns [] on timeout. Software filters apply as in ``recv``.
-        """
-        if self._is_shutdown:
-            raise can.CanOperationError("local bus is shut down")
-        out = self._hub.recv_local_batch(timeout)
-        if self._filters:
-            out = [m for m in out if self._matches_filters(m)]
-        return out
