@@ -464,6 +464,7 @@ class Autopilot:
         last_hb = -1.0
         while time.monotonic() - wall0 < max_wall_s:
             if self.hil is None:
+                self._deferred_gc.collect_if_due()  # no plant: nothing to be late for
                 if time.monotonic() < self._connect_after:
                     if self.on_poll is not None:
                         self._poll_gcs()

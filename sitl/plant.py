@@ -171,6 +171,7 @@ class PlantProcess:
         while self.link is None and time.monotonic() < deadline:
             self.link = self.server.accept(0.05, hil.PLANT_SYSID, hil.PLANT_COMPID)
             self.hub.poll(0.0)
+            self._deferred_gc.collect_if_due()  # (off in the loop, evtol.realtime): no step to be late for
         if self.server.stats.handshake_timeouts > refused:
             self.log(f"closed {self.server.stats.handshake_timeouts - refused} HIL connection(s) that sent no "
                      f"autopilot HEARTBEAT within {self.server.handshake_timeout_s:g} s")
