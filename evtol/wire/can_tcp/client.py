@@ -203,14 +203,14 @@ class TcpCanBus(can.BusABC):
         while True:
             if len(buf) < HEADER_SIZE:
                 return None
-            try:
-                size, msg = parse_record(buf, 0, self._channel)
-            except MalformedRecordError as exc:
-                if not is_control(buf):
-                    self._fail(f"malformed record from the hub: {exc}")
+            if is_control(buf):  # a MARK or ROLE: read as such, no exception built (as in parse_records)
                 if not self._take_control():
                     return None
                 continue
+            try:
+                size, msg = parse_record(buf, 0, self._channel)
+            except MalformedRecordError as exc:
+                self._fail(f"malformed record from the hub: {exc}")
             if msg is None:
                 return None
             del buf[:size]
