@@ -73,7 +73,10 @@ class Airframe:
     )
     rotor_inertia_in_body: int = _p("effects", "1", 0, 1, "rotor masses and inertias in the body inertia")
     gyroscopic_moments: int = _p("effects", "1", 0, 1, "rotor gyroscopic moments")
-    torque_reaction: int = _p("effects", "1", 0, 1, "motor torque reaction on the body")
+    torque_reaction: float = _p(
+        "effects", "1", 0.0, 1.0,
+        "yaw model: fraction f of the rotor spin-up reaction on the body (1 motor torque reaction, 0 drag torque)",
+    )
     gear_contact_frd_m: tuple[tuple[float, float, float], ...] = _p(
         "gear", "m", -100.0, 100.0, "landing-gear contact points from the CG, FRD (a flat plane below the CG)",
         (N_GEAR_POINTS, 3),
@@ -192,7 +195,7 @@ class Airframe:
         return dataclasses.replace(self, **changes)
 
 
-_SWITCHES = ("rotor_inertia_in_body", "gyroscopic_moments", "torque_reaction", "body_drag", "ground_contact")
+_SWITCHES = ("rotor_inertia_in_body", "gyroscopic_moments", "body_drag", "ground_contact")
 
 
 def _check_value(f: dataclasses.Field, value: Any) -> None:
@@ -251,11 +254,24 @@ def airframe_from_dict(data: dict[str, Any], origin: str = "<dict>") -> Airframe
         raise AirframeError(f"{origin}: {exc}") from None
 
 
+#: The packaged airframe the loader gives for None.
+DEFAULT_AIRFRAME = "hexa_evtol"
+
+
+def airframe_names() -> list[str]:
+    """Names of the packaged airframes (evtol/data/NAME.toml): ``hexa_evtol`` (the default, docs/model.md) and
+    ``paper-fit`` (its unpublished parameters fitted to the paper's results by ``python -m sitl.fit``)."""
+    return sorted(f.name[:-5] for f in resources.files("evtol.data").iterdir() if f.name.endswith(".toml"))
+
+
 def load_airframe(path: str | Path | None = None) -> Airframe:
-    """Load an airframe TOML file; None loads the packaged paper aircraft (hexa_evtol.toml)."""
+    """Load an airframe: None loads the packaged paper aircraft (hexa_evtol.toml), a packaged name
+    (``airframe_names()``, e.g. "paper-fit") that packaged file, anything else a TOML file path."""
     if path is None:
-        text = resources.files("evtol.data").joinpath("hexa_evtol.toml").read_text()
-        origin = "hexa_evtol.toml"
+        path = DEFAULT_AIRFRAME
+    if isinstance(path, str) and path in airframe_names():
+        text = resources.files("evtol.data").joinpath(f"{path}.toml").read_text()
+        origin = f"{path}.toml"
     else:
         text = Path(path).read_text()
         origin = str(path)

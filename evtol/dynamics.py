@@ -4,8 +4,12 @@ Equations (docs/model.md has them written out with sources):
 
 - Rotor spin, eq. (12): ndot_i = -K n_i^2 + u_i, u_i = motor torque / I_p (rad/s^2).
 - Thrust T_i = k_T n_i^2 along -z_B at the hub r_i; body moment r_i x (0, 0, -T_i).
-- Yaw: the motor torque reaction -I_p s_i u_i on the body about z_B (s_i = +1 clockwise from above);
-  with ``torque_reaction`` off, the quasi-steady aerodynamic torque -I_p K s_i n_i^2 instead.
+- Yaw about z_B (s_i = +1 clockwise from above), the model choice ``effects.torque_reaction`` = f in [0, 1]:
+  M_z = -I_p sum_i s_i (f u_i + (1 - f) K n_i^2) = -sum_i s_i I_p (K n_i^2 + f ndot_i). f = 1 is the motor
+  torque reaction -I_p s_i u_i (the stator pushes on the body: exact for a motor fixed to the airframe);
+  f = 0 the quasi-steady propeller drag torque -I_p K s_i n_i^2 (the paper's "unbalanced air drag from
+  propellers", which leaves out the reaction to the rotor's own spin-up); between, both (a share f of the
+  spin-up reaction reaches the body). The two agree in every trim (u_i = K n_i^2).
 - Rotor angular momentum h_r = I_p sum_i s_i n_i e_z; gyroscopic moment -w x h_r.
 - Rigid body (FRD): m (vdot + w x v) = F, J wdot + w x (J w + h_r) = M; gravity m R_NB^T g e_z.
 - Quadratic body drag per body axis: -0.5 rho CdA_j v_j |v_j|.
@@ -182,6 +186,7 @@ def plant_derivative(s: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
     kT = p[P_KT]
     K = p[P_K]
     Ip = p[P_IP]
+    f_react = p[P_REACTION]
 
     # Rotors: thrust, moments, angular momentum, spin dynamics.
     Fz = 0.0 * vx
@@ -199,10 +204,8 @@ def plant_derivative(s: np.ndarray, u: np.ndarray, p: np.ndarray) -> np.ndarray:
         Mx = Mx - ry * T
         My = My + rx * T
         spin = p[P_SPIN + i]
-        if p[P_REACTION] > 0.5:
-            Mz = Mz - Ip * spin * u[i]
-        else:
-            Mz = Mz - Ip * K * spin * n * n
+        # f u + (1 - f) K n^2: exactly u at f = 1 and K n^2 at f = 0 (0 x finite = 0).
+        Mz = Mz - Ip * spin * (f_react * u[i] + (1.0 - f_react) * K * n * n)
         hz = hz + Ip * spin * n
         sd[S_N1 + i] = -K * n * n + u[i]
     if p[P_GYRO] < 0.5:

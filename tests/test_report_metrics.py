@@ -8,7 +8,8 @@ import pytest
 
 from evtol.airframe import load_airframe
 from evtol.frames import X_ROTOR
-from gcs_tools.paper_report import FAILURE_CHANNELS, PAPER_TABLE5, _paper_rmse, adaptive_gain
+from sitl.paper_targets import FAILURE_CHANNELS, PAPER_TABLE5, adaptive_gain
+from sitl.paper_targets import paper_rmse as _paper_rmse
 from sitl.run import run_case
 
 
