@@ -271,17 +271,41 @@ def _cmd_report(args: argparse.Namespace) -> int:
         return _flight_report(args)
     if args.json or args.t_from is not None or args.t_to is not None:
         raise CliError("--json, --from and --to need a recorded flight: report FILE.tlog")
-    from gcs_tools.paper_report import run_suite, write_report
+    if args.airframe is not None:
+        raise CliError("--airframe is for a recorded flight; give the experiments' airframe with "
+                       "--config NAME=AIRFRAME:PRESET")
+    from gcs_tools.paper_compare import load_fit_info
+    from gcs_tools.paper_report import check_config, run_suite, select_configs, write_report
 
-    presets = args.preset or ["paper", "calibrated"]
+    docs = Path(args.docs)
+    try:
+        configs = select_configs(args.preset, args.config)
+        for c in configs:
+            check_config(c)
+        fit = load_fit_info(Path(args.fit) if args.fit else docs / "fit" / "fit.json")
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     suites = []
-    for p in presets:
-        print(f"running the paper's experiments with preset {p!r} ...", flush=True)
-        suites.append(run_suite(p, args.duration))
-    cmd = "python -m gcs_tools report" + "".join(f" --preset {p}" for p in (args.preset or []))
-    out = write_report(suites, Path(args.docs), cmd)
+    for c in configs:
+        print(f"running the paper's experiments: configuration {c.name!r} (airframe {c.airframe or 'default'}, "
+              f"preset {c.preset}) ...", flush=True)
+        suites.append(run_suite(c, args.duration))
+    cmd = ("python -m gcs_tools report" + "".join(f" --preset {p}" for p in (args.preset or []))
+           + "".join(f" --config {c.name}={c.airframe or ''}:{c.preset}" for c in (args.config or []))
+           + (f" --duration {args.duration:g}" if args.duration is not None else ""))
+    out = write_report(suites, docs, cmd, fit)
     print(f"wrote {out}")
     return 0
+
+
+def _report_config(text: str):
+    """argparse type of ``report --config``: NAME=AIRFRAME:PRESET (gcs_tools.paper_report.parse_config)."""
+    from gcs_tools.paper_report import parse_config
+
+    try:
+        return parse_config(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 # -------------------------------------------------------------------------------------------- parser
@@ -391,19 +415,32 @@ def build_parser() -> argparse.ArgumentParser:
     pl_.set_defaults(func=_cmd_plot)
 
     rep = sub.add_parser("report", help="paper reproduction report, or metrics of a recorded flight",
-                         description="Without a file: run the paper's experiments in process and write "
-                                     "docs/results.md. With FILE.tlog: the paper's Table 5 metrics of that "
+                         description="Without a file: run the paper's experiments in process for each "
+                                     "configuration (airframe + controller preset) and write docs/results.md, "
+                                     "results.json and figures/ (default configurations: paper and calibrated "
+                                     "on the default airframe, and paper-fit when python -m sitl.fit has "
+                                     "written it). With FILE.tlog: the paper's Table 5 metrics of that "
                                      "flight (RMSE with zero references, peak motor power, max |Vy|, |Vz|, "
                                      "altitude loss).")
     rep.add_argument("tlog", nargs="?", default=None, help="a recorded flight log (.tlog)")
-    rep.add_argument("--preset", action="append", help="controller preset(s) (default: paper and calibrated)")
-    rep.add_argument("--duration", type=float, default=None, help="seconds per run (default: the scenario's 20 s)")
+    rep.add_argument("--preset", action="append",
+                     help="run this configuration (paper, calibrated, paper-fit; another preset name: that preset "
+                          "on the default airframe); repeatable (default: all default configurations)")
+    rep.add_argument("--config", action="append", type=_report_config, metavar="NAME=AIRFRAME:PRESET",
+                     help="run your own configuration (beside those --preset names; without --preset, only "
+                          "yours): AIRFRAME a packaged airframe name or a TOML path (empty: the default), PRESET "
+                          "a controller preset; repeatable")
+    rep.add_argument("--duration", type=positive_seconds, default=None,
+                     help="seconds per run (default: the scenario's 20 s)")
     rep.add_argument("--docs", default="docs", help="where results.md and figures/ go (default: docs)")
+    rep.add_argument("--fit", default=None, metavar="FIT.json",
+                     help="the fit's record, for its held-out cases (default: DOCS/fit/fit.json, if present)")
     rep.add_argument("--from", dest="t_from", type=float, default=None, metavar="S",
                      help="flight log: window start, sim s (e.g. the failure time)")
     rep.add_argument("--to", dest="t_to", type=float, default=None, metavar="S", help="flight log: window end, sim s")
     rep.add_argument("--json", action="store_true", help="flight log: print JSON")
-    rep.add_argument("--airframe", default=None, help="airframe TOML for the hover power (default: the paper's)")
+    rep.add_argument("--airframe", default=None,
+                     help="flight log: airframe TOML for the hover power (default: the paper's)")
     rep.set_defaults(func=_cmd_report)
     return ap
 

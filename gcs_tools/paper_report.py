@@ -1,14 +1,17 @@
 """Reproduce the paper's experiments and write docs/results.md with figures (python -m gcs_tools report).
 
 Runs fig5 (nonlinear and LPV plant), cases 1-6 with the adaptive MPC, the conventional MPC and the
-gain-scheduled LQR baseline, for each controller preset, in process (sitl.run.run_case). Everything in
-results.md is measured by this run; the paper's numbers are quoted from its Table 5 and text.
+gain-scheduled LQR baseline, for each report configuration (a name, an airframe and a controller preset:
+``ReportConfig``), in process (sitl.run.run_case). Everything in results.md is measured by this run; the
+paper's numbers are quoted from its Table 5 and text (sitl.paper_targets). The side-by-side section (the paper,
+paper-fit and today's) is gcs_tools.paper_compare.
 """
 
 from __future__ import annotations
 
 import json
 import platform
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,28 +19,15 @@ from pathlib import Path
 import numpy as np
 
 from evtol import plots
+from evtol.airframe import DEFAULT_AIRFRAME
 from evtol.frames import X_ROTOR
+from gcs_tools import paper_compare
 
-# Paper Table 5 (RMSE with zero references; rates in deg/s) and its peak-power rows.
-PAPER_TABLE5 = {
-    "case1": {"failed": "N/A", "power": "N/A", "peak_rotor": "FL/FR", "peak_pct": 108.9, "vx": 0.0, "vy": 0.0913,
-              "vz": 0.0, "pitch": 0.5800, "roll": 0.0, "yaw": 0.0, "sum": 0.6720},
-    "case2": {"failed": "FR", "power": "66%", "peak_rotor": "FL", "peak_pct": 131.4, "vx": 0.0010, "vy": 0.0933,
-              "vz": 0.0124, "pitch": 0.5870, "roll": 0.0044, "yaw": 0.2031, "sum": 0.9013},
-    "case3": {"failed": "FR", "power": "33%", "peak_rotor": "FL", "peak_pct": 158.1, "vx": 0.0015, "vy": 0.0968,
-              "vz": 0.0283, "pitch": 0.5962, "roll": 0.0063, "yaw": 0.3041, "sum": 1.0333},
-    "case3_mpc": {"failed": "FR", "power": "33%", "peak_rotor": "FL", "peak_pct": 158.1, "vx": 0.0108,
-                  "vy": 0.1003, "vz": 0.0301, "pitch": 0.5814, "roll": 0.1308, "yaw": 0.2791, "sum": 1.1325},
-    "case4": {"failed": "ML", "power": "33%", "peak_rotor": "FL/FR", "peak_pct": 154.0, "vx": 0.0, "vy": 0.0937,
-              "vz": 0.0228, "pitch": 0.5873, "roll": 0.0, "yaw": 0.0, "sum": 0.7038},
-    "case5": {"failed": "ML", "power": "33%", "peak_rotor": "FR/RL", "peak_pct": 154.4, "vx": 0.0, "vy": 0.3170,
-              "vz": 0.0233, "pitch": 1.0650, "roll": 0.0, "yaw": 0.0, "sum": 1.4054},
-    "case6": {"failed": "ML", "power": "33%", "peak_rotor": "FL", "peak_pct": 156.0, "vx": 0.0917, "vy": 0.0952,
-              "vz": 0.0237, "pitch": 0.5902, "roll": 0.5903, "yaw": 0.1609, "sum": 1.5520},
-}
-PAPER_MAX_VY = {"case1": 0.208, "case2": 0.213, "case3": 0.22}
-PAPER_FIG5_PEAK_VZ = {"nonlinear": 0.127, "lpv": 0.119}
-TAGS = ("FR", "FL", "MR", "ML", "RR", "RL")
+# The paper's published numbers and the adaptive-gain measure live in sitl.paper_targets (sitl.fit fits to them).
+from sitl.paper_targets import CHANNELS as _CHANNELS
+from sitl.paper_targets import PAPER_TABLE5, TAGS, adaptive_gain
+from sitl.paper_targets import paper_rmse as _paper_rmse
+
 RUNS = [("fig5", "ampc", "nonlinear"), ("fig5", "ampc", "lpv"), ("case1", "ampc", "nonlinear"),
         ("case2", "ampc", "nonlinear"), ("case3", "ampc", "nonlinear"), ("case3", "mpc", "nonlinear"),
         ("case4", "ampc", "nonlinear"), ("case5", "ampc", "nonlinear"), ("case6", "ampc", "nonlinear")]
@@ -47,24 +37,104 @@ CONTROLLERS = ("ampc", "mpc", "lqr")
 RUNS += [(c, k, "nonlinear") for c in CASES for k in CONTROLLERS if (c, k, "nonlinear") not in RUNS]
 
 
+@dataclass(frozen=True)
+class ReportConfig:
+    """One configuration of the report: its name (section heading, figure names, results.json key), the
+    airframe of the autopilot and the plant (a packaged name such as "paper-fit", a TOML path, or None for
+    the default, evtol/data/hexa_evtol.toml) and the controller preset."""
+
+    name: str
+    airframe: str | None
+    preset: str
+
+
+#: A configuration's name: it goes into figure file names.
+_NAME = re.compile(r"[A-Za-z0-9_.-]+")
+
+
+def default_configs(fit_available: bool | None = None) -> list[ReportConfig]:
+    """"paper" (Table 4 exactly) and "calibrated" on the default airframe, and "paper-fit" (airframe and preset
+    "paper-fit", written by ``python -m sitl.fit``) when both packaged files exist."""
+    out = [ReportConfig("paper", None, "paper"), ReportConfig("calibrated", None, "calibrated")]
+    if paper_compare.paper_fit_available() if fit_available is None else fit_available:
+        out.append(ReportConfig(paper_compare.PAPER_FIT, paper_compare.PAPER_FIT, paper_compare.PAPER_FIT))
+    return out
+
+
+def parse_config(text: str) -> ReportConfig:
+    """``NAME=AIRFRAME:PRESET`` (AIRFRAME a packaged airframe name or a TOML path, empty for the default;
+    split at the last colon). Raises ValueError saying what is wrong."""
+    name, eq, rest = text.partition("=")
+    airframe, colon, preset = rest.rpartition(":")
+    if not eq or not colon:
+        raise ValueError(f"expected NAME=AIRFRAME:PRESET (AIRFRAME may be empty for the default), got {text!r}")
+    if not _NAME.fullmatch(name):
+        raise ValueError(f"configuration name must be letters, digits, '_', '.' or '-', got {name!r} in {text!r}")
+    if not preset:
+        raise ValueError(f"no preset after the last ':' in {text!r}")
+    return ReportConfig(name, airframe or None, preset)
+
+
+def select_configs(names: list[str] | None = None, extra: list[ReportConfig] | None = None,
+                   fit_available: bool | None = None) -> list[ReportConfig]:
+    """The configurations to run: ``names`` picks default configurations by name (a name without one means the
+    default airframe with the preset of that name), ``extra`` adds the user's; neither: the defaults. Raises
+    ValueError on a name given twice."""
+    if not names and not extra:
+        return default_configs(fit_available)
+    by = {c.name: c for c in default_configs(fit_available)}
+    out = [by.get(n, ReportConfig(n, None, n)) for n in names or []] + list(extra or [])
+    seen = [c.name for c in out]
+    dup = sorted({n for n in seen if seen.count(n) > 1})
+    if dup:
+        raise ValueError(f"configuration {', '.join(dup)} given twice")
+    return out
+
+
+def check_config(c: ReportConfig) -> None:
+    """Raises ValueError when the preset is unknown or the airframe does not load (before any run)."""
+    from autopilot.config import preset_names
+    from evtol.airframe import AirframeError, load_airframe
+
+    if c.preset not in preset_names():
+        raise ValueError(f"configuration {c.name}: unknown preset {c.preset!r}; valid: {', '.join(preset_names())}")
+    try:
+        load_airframe(c.airframe)
+    except (AirframeError, OSError) as exc:
+        raise ValueError(f"configuration {c.name}: airframe {c.airframe!r}: {exc}") from None
+
+
 @dataclass
 class Suite:
+    name: str  # the configuration's
+    airframe: str | None  # packaged name or path; None: the default
     preset: str
     results: dict  # key (case, controller, plant) -> RunResult
     metrics: dict  # same key -> metrics dict
 
+    @property
+    def airframe_label(self) -> str:
+        return self.airframe or DEFAULT_AIRFRAME
 
-def run_suite(preset: str, duration_s: float | None = None, log=print) -> Suite:
+
+def run_suite(preset: str | ReportConfig, duration_s: float | None = None, log=print, airframe: str | None = None,
+              name: str | None = None, runs=None) -> Suite:
+    """Every run of ``runs`` (default RUNS) with the preset on the airframe (the autopilot's and the plant's).
+    ``preset`` may be a ReportConfig (then ``airframe`` and ``name`` come from it)."""
     from sitl.run import run_case
 
+    if isinstance(preset, ReportConfig):
+        name, airframe, preset = preset.name, preset.airframe, preset.preset
+    name = name or preset
     results, mets = {}, {}
-    for case, ctl, plant in RUNS:
-        res, m = run_case(case, ctl, plant, duration_s, preset)
+    for case, ctl, plant in RUNS if runs is None else runs:
+        res, m = run_case(case, ctl, plant, duration_s, preset, airframe_path=airframe)
+        m["airframe"] = airframe or DEFAULT_AIRFRAME
         results[(case, ctl, plant)] = res
         mets[(case, ctl, plant)] = m
-        log(f"  {preset:>10} {case:>5} {ctl:>4} {plant:>9}: rmse sum {m['rmse']['sum']:.4f} "
+        log(f"  {name:>10} {case:>5} {ctl:>4} {plant:>9}: rmse sum {m['rmse']['sum']:.4f} "
             f"peak {m['peak_motor_power_eq10_pct']:.1f}% (eq. 10) recovered {m['recovered']} ({m['wall_s']:.1f} s)")
-    return Suite(preset, results, mets)
+    return Suite(name, airframe, preset, results, mets)
 
 
 def _key(case: str, ctl: str = "ampc", plant: str = "nonlinear") -> tuple[str, str, str]:
@@ -97,31 +167,6 @@ def _table5(s: Suite) -> list[str]:
         row(f"{label} (paper)", lambda c, k, pk=pk: f"{paper(c, k)[pk]:.4f}")
         row(f"**{label} (ours)**", lambda c, k, ok=ok: f"{s.metrics[_key(c, k)]['rmse'][ok]:.4f}")
     return lines
-
-
-#: The channels a motor failure drives (Table 5's x1..x3 and the roll rate); the gust drives the pitch rate.
-FAILURE_CHANNELS = ("vx_m_s", "vy_m_s", "vz_m_s", "roll_rate_deg_s")
-_CHANNELS = (("V_x", "vx", "vx_m_s"), ("V_y", "vy", "vy_m_s"), ("V_z", "vz", "vz_m_s"),
-             ("pitch rate", "pitch", "pitch_rate_deg_s"), ("roll rate", "roll", "roll_rate_deg_s"),
-             ("yaw rate", "yaw", "yaw_rate_deg_s"))
-
-
-def adaptive_gain(a: dict, c: dict) -> dict:
-    """How much the adaptive MPC lowers case 3's RMSE against the conventional one, per channel and summed.
-    ``a``, ``c``: Table 5 RMSE dicts keyed as ``sitl.metrics`` (vx_m_s, ..., sum). Returns, per key and for
-    ``failure_sum`` (the sum over FAILURE_CHANNELS), ``(ampc, mpc, lower_pct)`` with lower_pct = 100 (mpc -
-    ampc) / mpc (positive: the adaptive one is better; None when the MPC's value is 0)."""
-    out = {}
-    for key in [k for _, _, k in _CHANNELS] + ["sum", "failure_sum"]:
-        va = sum(a[k] for k in FAILURE_CHANNELS) if key == "failure_sum" else a[key]
-        vc = sum(c[k] for k in FAILURE_CHANNELS) if key == "failure_sum" else c[key]
-        out[key] = (va, vc, 100.0 * (vc - va) / vc if vc else None)
-    return out
-
-
-def _paper_rmse(case_key: str) -> dict:
-    p = PAPER_TABLE5[case_key]
-    return {k: p[pk] for _, pk, k in _CHANNELS} | {"sum": p["sum"]}
 
 
 def _per_channel(s: Suite) -> list[str]:
@@ -217,8 +262,9 @@ def _claims(s: Suite) -> list[tuple[str, bool, str]]:
     return out
 
 
-def _trim_power_change_pct(case: str) -> float | None:
-    """The hover power change the failure's trim predicts (evtol.trim: sum of the six shaft powers), %."""
+def _trim_power_change_pct(case: str, airframe: str | None = None) -> float | None:
+    """The hover power change the failure's trim predicts on ``airframe`` (evtol.trim: sum of the six shaft
+    powers), %."""
     from evtol.airframe import load_airframe
     from evtol.trim import trim
     from sitl.scenario import load_scenario
@@ -227,7 +273,7 @@ def _trim_power_change_pct(case: str) -> float | None:
     if not sc.failures:
         return None
     f = sc.failures[0]
-    return float(np.sum(trim(load_airframe(), f.motor, f.power).motor_power_pct) / 6.0 - 100.0)
+    return float(np.sum(trim(load_airframe(airframe), f.motor, f.power).motor_power_pct) / 6.0 - 100.0)
 
 
 def _energy(s: Suite) -> list[str]:
@@ -245,7 +291,7 @@ def _energy(s: Suite) -> list[str]:
         e = s.metrics[(c, "ampc", "nonlinear")]["energy"]
         p = PAPER_TABLE5[c]
         fail = "none" if p["failed"] == "N/A" else f"{p['failed']}, {p['power']}"
-        tr = _trim_power_change_pct(c)
+        tr = _trim_power_change_pct(c, s.airframe)
         out.append(f"| {c} | {fail} | {e['hover_power_before_kW']:.1f} | {e['hover_power_after_kW']:.1f} | "
                    f"{e['hover_power_increase_pct']:+.2f} | {'-' if tr is None else format(tr, '+.2f')} | "
                    f"{e['energy_used_Wh']:.0f} | {e['endurance_before_min']:.2f} | "
@@ -255,7 +301,7 @@ def _energy(s: Suite) -> list[str]:
 
 def _figures(s: Suite, figdir: Path) -> list[Path]:
     r = s.results
-    p = s.preset
+    p = s.name
     figdir.mkdir(parents=True, exist_ok=True)
     out = []
     f5, f5l = r[_key("fig5")], r[_key("fig5", "ampc", "lpv")]
@@ -303,7 +349,7 @@ def _peak_distance(s: Suite) -> str:
 
 def _discussion(suites: list[Suite]) -> list[str]:
     sp = _model_spread()
-    by = {s.preset: s for s in suites}
+    by = {s.name: s for s in suites}
     cal = f" (with it our peaks are {_peak_distance(by['calibrated'])})" if "calibrated" in by else ""
     lines = ["## Why our numbers differ from the paper's", ""]
     lines += [
@@ -344,7 +390,26 @@ def _discussion(suites: list[Suite]) -> list[str]:
     return lines
 
 
-def write_report(suites: list[Suite], docs: Path, command: str) -> Path:
+#: What the known configurations are, for the introduction.
+_ABOUT = {"paper": "Table 4 exactly", "calibrated": "the pitch- and roll-rate weights scaled by 0.003 (see "
+          "`autopilot/presets/calibrated.toml` and `bench/calibrate.py`)",
+          paper_compare.PAPER_FIT: "the parameters the paper does not publish (yaw model, K, hub geometry, motor caps, "
+          "scales of Table 4's weight groups) fitted to its published results by `python -m sitl.fit` "
+          "(docs/fit/fit.json)"}
+
+
+def _configurations(suites: list[Suite]) -> str:
+    parts = [f"`{s.name}` (airframe `{s.airframe_label}`, preset `{s.preset}`"
+             + (f": {_ABOUT[s.name]})" if s.name in _ABOUT else ")") for s in suites]
+    return (f"{len(suites)} configuration{'s' if len(suites) != 1 else ''} (airframe, controller preset) "
+            f"{'are' if len(suites) != 1 else 'is'} reported: " + "; ".join(parts) + ".")
+
+
+def write_report(suites: list[Suite], docs: Path, command: str, fit: dict | None = None,
+                 fit_available: bool | None = None) -> Path:
+    """docs/results.md, docs/results.json and docs/figures/ from the suites. ``fit``: docs/fit/fit.json's
+    content (its ``held_out`` columns are marked as the check); ``fit_available``: whether the packaged
+    paper-fit files exist (None: look)."""
     figdir = docs / "figures"
     lines = [
         "# Results against the paper",
@@ -356,17 +421,17 @@ def write_report(suites: list[Suite], docs: Path, command: str) -> Path:
         "power the rotor absorbs at its speed, 100 (n / n_h)^3 % of hover power; the shaft power I_p u n is given "
         "beside it, labelled (it reads the assumed 200% cap whenever a rotor saturates at or above hover speed).",
         "",
-        "Two controller presets are reported: `paper` is Table 4 exactly; `calibrated` scales the pitch- and "
-        "roll-rate weights by 0.003 (see `autopilot/presets/calibrated.toml` and `bench/calibrate.py`). The paper's "
-        "airframe geometry and aerodynamic coefficients are not published, so our plant (docs/model.md) is a "
-        "reconstruction; the paper's weights were calibrated on its own plant.",
+        _configurations(suites) + " The paper's airframe geometry and aerodynamic coefficients are not published, "
+        "so our plant (docs/model.md) is a reconstruction; the paper's weights were calibrated on its own plant.",
         "",
         "Settling band for `settle_time_s`: |V| <= 0.02 m/s and |rate| <= 0.2 deg/s on every axis from then on. "
         "`recovered`: settled within 10 s, altitude loss <= 1 m, tilt <= 15 deg, no non-finite value.",
         "",
     ]
+    lines += paper_compare.section(suites, fit, fit_available)
     for s in suites:
-        lines += [f"## Preset `{s.preset}`", "", "### Table 5", ""] + _table5(s) + [""]
+        lines += [f"## Configuration `{s.name}`: airframe `{s.airframe_label}`, preset `{s.preset}`", "",
+                  "### Table 5", ""] + _table5(s) + [""]
         lines += ["### Recovery", "", "| run | settle s | altitude loss m | max abs Vy m/s | max abs Vz m/s | "
                   "recovered | QP failures | solve median ms | solve p99 ms |", "|---|---|---|---|---|---|---|---|---|"]
         for k, m in s.metrics.items():
@@ -401,5 +466,5 @@ def write_report(suites: list[Suite], docs: Path, command: str) -> Path:
     out = docs / "results.md"
     out.write_text("\n".join(lines) + "\n")
     (docs / "results.json").write_text(json.dumps(
-        {s.preset: {"/".join(k): m for k, m in s.metrics.items()} for s in suites}, indent=1) + "\n")
+        {s.name: {"/".join(k): m for k, m in s.metrics.items()} for s in suites}, indent=1) + "\n")
     return out

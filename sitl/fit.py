@@ -77,8 +77,14 @@ def runs_for(chosen: list[Target]) -> tuple[tuple[str, str, str], ...]:
 
 
 def _eval_job(args: tuple) -> dict:
+    """One candidate in a worker. A candidate the model cannot fly (an exception in a run) scores every target
+    at its cap and says why in the log, instead of stopping the fit."""
     values, runs, duration_s = args
-    return evaluate(values, runs, duration_s)
+    try:
+        return evaluate(values, runs, duration_s)
+    except Exception as exc:  # noqa: BLE001 - reported with the evaluation, the fit goes on
+        return {"obs": {}, "trim_dev_pct": math.inf, "recovered": {}, "wall_s": 0.0,
+                "error": f"{type(exc).__name__}: {exc}"}
 
 
 @dataclass
@@ -115,7 +121,8 @@ class Problem:
             res = self.residuals_of(ev)
             self.cache[k] = (res, ev)
             self.log(f"  eval {self.evaluations:4d}: cost {0.5 * float(res @ res):9.4f}  "
-                     + " ".join(f"{p.name}={p.value(zi):.4g}" for p, zi in zip(self.free, k, strict=True)))
+                     + " ".join(f"{p.name}={p.value(zi):.4g}" for p, zi in zip(self.free, k, strict=True))
+                     + (f"  ({ev['error']})" if ev.get("error") else ""))
         return [self.cache[k][0] for k in keys]
 
     def fun(self, z: np.ndarray) -> np.ndarray:
@@ -131,6 +138,21 @@ class Problem:
             pts.append(zj)
         f = self.many(pts)
         return np.column_stack([(f[j + 1] - f[0]) / steps[j] for j in range(len(z))])
+
+
+#: Half-width (in z) of the second, local Latin-hypercube sample around the best start.
+LOCAL_HALF_WIDTH = 0.12
+
+
+def known_starts() -> list[dict[str, float]]:
+    """Today's two configurations as fit parameters: the default airframe with preset ``paper`` (Table 4) and
+    with preset ``calibrated`` (its pitch- and roll-rate weights as the rate scale)."""
+    from autopilot.config import load_preset
+    from autopilot.mpc import MpcWeights
+
+    cal = load_preset("calibrated")
+    rate = cal.get("MPC_Q_PITCHRT", MpcWeights().q_pitch_rate) / MpcWeights().q_pitch_rate
+    return [today_values(), today_values() | {"q_rate_scale": rate}]
 
 
 def latin_hypercube(d: int, n: int, seed: int) -> np.ndarray:
@@ -158,13 +180,18 @@ def run_fit(free_names: list[str], *, hold_out: tuple[str, ...] = DEFAULT_HOLD_O
     pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) if jobs > 1 else None
     try:
         prob = Problem(free, fixed, chosen, run_keys, duration_s, pool, log=log)
-        z_today = np.array([p.z(p.today) for p in free])
-        lhs = latin_hypercube(len(free), samples, seed)
-        starts = [z_today, *lhs]
-        log(f"sitl.fit: {len(free)} parameters, {len(chosen)} targets, {len(run_keys)} runs per evaluation, "
-            f"{len(starts)} start points (seed {seed})")
-        f_starts = prob.many(starts)
-        costs = [0.5 * float(f @ f) for f in f_starts]
+        known = [np.array([p.z(v[p.name]) for p in free]) for v in known_starts()]
+        global_lhs = list(latin_hypercube(len(free), samples, seed))
+        log(f"sitl.fit: {len(free)} parameters, {len(chosen)} targets, {len(run_keys)} runs per evaluation; "
+            f"starts: today's presets ({len(known)}) and {samples} Latin-hypercube points (seed {seed}), then "
+            f"{samples} around the best (half-width {LOCAL_HALF_WIDTH})")
+        starts = [*known, *global_lhs]
+        costs = [0.5 * float(f @ f) for f in prob.many(starts)]
+        centre = starts[int(np.argmin(costs))]
+        local = [np.clip(centre + LOCAL_HALF_WIDTH * (2.0 * u - 1.0), 0.0, 1.0)
+                 for u in latin_hypercube(len(free), samples, seed + 1)]
+        starts += local
+        costs += [0.5 * float(f @ f) for f in prob.many(local)]
         best = int(np.argmin(costs))
         log(f"  best start: #{best} cost {costs[best]:.4f} (today's {costs[0]:.4f})")
         sol = least_squares(prob.fun, starts[best], jac=prob.jac, bounds=(0.0, 1.0), method="trf",

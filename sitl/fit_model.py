@@ -65,7 +65,8 @@ class FitParam:
 
 #: Everything the fit may change. Ranges: the yaw fraction over its whole meaning; K from a figure of merit
 #: of 0.75 / 3 to 0.75 / 0.5 (it sets the failed rotor's decay, eq. 12; Table 2's trims do not depend on it);
-#: hub positions +-30% of the Fig. 1 layout; motor caps 1.5-3x hover (the NASA study's 2x in the middle);
+#: hub positions +-30% of the Fig. 1 layout; motor caps up to 3x hover (the NASA study's 2x), the peak power at
+#: least 1.85x (the LPV family's total-loss trim needs 183.7% on four motors);
 #: Table 4's weight groups over decades (the paper's units are not stated), R fixed (only Q / R matters).
 PARAMS: tuple[FitParam, ...] = (
     FitParam("yaw_reaction", "effects.torque_reaction: share f of the spin-up reaction (1 reaction, 0 drag)",
@@ -74,7 +75,7 @@ PARAMS: tuple[FitParam, ...] = (
     FitParam("arm_x_scale", "rotors.position_frd_m: x of rotors 1, 2, 5, 6 / 4.5 m", "1", 0.7, 1.3, 1.0),
     FitParam("arm_y_scale", "rotors.position_frd_m: y of rotors 1, 2, 5, 6 / 2.5 m", "1", 0.7, 1.3, 1.0),
     FitParam("mid_y_scale", "rotors.position_frd_m: y of rotors 3, 4 / 5.5 m", "1", 0.7, 1.3, 1.0),
-    FitParam("peak_power_ratio", "motors.peak_power_ratio", "1", 1.5, 3.0, 2.0),
+    FitParam("peak_power_ratio", "motors.peak_power_ratio", "1", 1.85, 3.0, 2.0),
     FitParam("torque_cap_ratio", "motors.torque_cap_ratio", "1", 1.5, 3.0, 2.0),
     FitParam("q_vxy_scale", "MPC_Q_VX and MPC_Q_VY / Table 4", "1", 1e-2, 1e3, 1.0, log=True),
     FitParam("q_vz_scale", "MPC_Q_VZ / Table 4", "1", 1e-3, 1e1, 1.0, log=True),
@@ -148,7 +149,11 @@ def evaluate(values: dict[str, float], runs: tuple[tuple[str, str, str], ...],
     if not math.isfinite(dev):
         return {"obs": {}, "trim_dev_pct": dev, "recovered": {}, "wall_s": time.perf_counter() - t0,
                 "error": "a Table 2 trim failed"}
-    fams = build_all_families(af)
+    try:
+        fams = build_all_families(af)
+    except (TrimError, ValueError, np.linalg.LinAlgError) as exc:
+        return {"obs": {}, "trim_dev_pct": dev, "recovered": {}, "wall_s": time.perf_counter() - t0,
+                "error": f"LPV family: {exc}"}
     mets, fig5 = {}, None
     for case, ctl, plant in runs:
         controller = build_controller(af, ctl, "paper", params, families=fams)

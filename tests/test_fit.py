@@ -118,3 +118,13 @@ def test_the_packaged_paper_fit_airframe_keeps_table_2_and_says_what_was_fitted(
             if other["value"] != entry["value"]:
                 assert other["source"].startswith("fitted to the paper"), f"{section}.{key}"
     assert "paper-fit" in preset_names() and load_preset("paper-fit")
+
+
+def test_packaged_airframes_load_by_name_and_a_path_still_loads_a_file(tmp_path):
+    assert "hexa_evtol" in airframe_names()
+    assert load_airframe("hexa_evtol") == load_airframe()
+    path = tmp_path / "mine.toml"
+    path.write_text(resources.files("evtol.data").joinpath("hexa_evtol.toml").read_text())
+    assert load_airframe(str(path)) == load_airframe()
+    with pytest.raises(OSError):
+        load_airframe("no-such-airframe")
