@@ -50,7 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "the CAN port, evtol.wire.can_tcp.default_token_path)")
     ap.add_argument("--preset", default="paper", help=f"controller tuning: {', '.join(preset_names())}")
     ap.add_argument("--controller", default="ampc", help=CONTROLLER_HELP)
-    ap.add_argument("--airframe", default=None, help="the autopilot's own airframe: a TOML path or a packaged name (hexa_evtol, the default; paper-fit)")
+    ap.add_argument("--airframe", default=None,
+                    help="the autopilot's own airframe: TOML path or packaged name (default hexa_evtol; paper-fit)")
     gcs_cli.add_arguments(ap)  # --gcs-port ... --gcs-host, --signing-key-file, --no-gcs, --sysid
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="set a parameter at start (repeatable), e.g. SYS_FAILURE_EN=1")

@@ -75,7 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=0, help="seed of the plant's noise generator")
     ap.add_argument("--esc-speed-noise", type=float, default=0.0, help="ESC speed noise 1-sigma, rad/s")
     ap.add_argument("--esc-power-noise", type=float, default=0.0, help="ESC power noise 1-sigma, W")
-    ap.add_argument("--airframe", default=None, help="plant airframe: a TOML path or a packaged name (hexa_evtol, the default; paper-fit)")
+    ap.add_argument("--airframe", default=None,
+                    help="plant airframe: TOML path or packaged name (default hexa_evtol; paper-fit)")
     ap.add_argument("--battery-soc", type=fraction, default=None,
                     help="battery state of charge at the start, 0..1 (default: the airframe's, full)")
     ap.add_argument("--metrics-json", type=Path, default=None, help="write the run's metrics here at the end")

@@ -114,7 +114,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--plant", default="nonlinear", help="nonlinear (rigid body) or lpv (the LPV model, Fig. 5)")
     ap.add_argument("--duration", type=positive_seconds, default=None, help="seconds (default: the scenario's)")
     ap.add_argument("--preset", default="paper", help=f"controller tuning: {', '.join(preset_names())}")
-    ap.add_argument("--airframe", default=None, help="the autopilot's airframe: a TOML path or a packaged name (hexa_evtol, the default; paper-fit)")
+    ap.add_argument("--airframe", default=None,
+                    help="the autopilot's airframe: TOML path or packaged name (default hexa_evtol; paper-fit)")
     ap.add_argument("--plant-airframe", default=None, help="a different airframe for the plant (perturbed)")
     ap.add_argument("--detector", action="store_true",
                     help="failure status from the fault detector instead of the scenario (known failure)")

@@ -19,7 +19,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap = Parser(prog="python -m sitl.trim", description=__doc__.splitlines()[2])
     ap.add_argument("--motor", type=motor_number, required=True, help="failed motor, 1..6 (paper numbering)")
     ap.add_argument("--power", type=fraction, required=True, help="remaining power fraction of hover, 0..1")
-    ap.add_argument("--airframe", default=None, help="airframe: a TOML path or a packaged name (hexa_evtol, the default; paper-fit)")
+    ap.add_argument("--airframe", default=None,
+                    help="airframe: TOML path or packaged name (default hexa_evtol; paper-fit)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     return ap
 
