@@ -50,7 +50,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_HOLD_OUT = ("case2", "case6")
 #: Forward-difference step on the normalized parameters (z in [0, 1]): large enough to step over the
 #: closed loop's small non-smooth kinks (QP active sets, saturation), small against the ranges.
-DIFF_STEP = 0.03
+DIFF_STEP = 0.05
 
 
 def _column_case(column: str) -> str:
@@ -196,7 +196,11 @@ def run_fit(free_names: list[str], *, hold_out: tuple[str, ...] = DEFAULT_HOLD_O
         log(f"  best start: #{best} cost {costs[best]:.4f} (today's {costs[0]:.4f})")
         sol = least_squares(prob.fun, starts[best], jac=prob.jac, bounds=(0.0, 1.0), method="trf",
                             x_scale=1.0, max_nfev=max_nfev, xtol=1e-4, ftol=1e-4, gtol=1e-6)
-        z_fit = sol.x
+        # The best point flown (least squares returns its last iterate, which on this non-smooth objective
+        # is not always the best one it evaluated).
+        best_key = min(prob.cache, key=lambda k: float(prob.cache[k][0] @ prob.cache[k][0]))
+        z_fit = np.array(best_key)
+        cost_fit = 0.5 * float(prob.cache[best_key][0] @ prob.cache[best_key][0])
         # Every target with the fitted values, held-out cases included.
         fitted = prob.values(z_fit)
         final = evaluate(fitted, TARGET_RUNS if runs is None else run_keys, duration_s)
@@ -218,7 +222,7 @@ def run_fit(free_names: list[str], *, hold_out: tuple[str, ...] = DEFAULT_HOLD_O
         "hold_out": list(hold_out), "free": list(free_names),
         "params": {p.name: fitted[p.name] for p in PARAMS},
         "today": today_values(),
-        "cost_today": costs[0], "cost_best_start": costs[best], "cost_fit": 0.5 * float(sol.fun @ sol.fun),
+        "cost_today": costs[0], "cost_best_start": costs[best], "cost_fit": cost_fit,
         "least_squares": {"status": int(sol.status), "message": str(sol.message), "nfev": int(sol.nfev)},
         "evaluations": prob.evaluations, "trim_dev_pct": final["trim_dev_pct"],
         "recovered": final["recovered"], "targets": rows, "wall_s": time.perf_counter() - t0,

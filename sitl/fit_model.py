@@ -80,7 +80,7 @@ PARAMS: tuple[FitParam, ...] = (
     FitParam("q_vxy_scale", "MPC_Q_VX and MPC_Q_VY / Table 4", "1", 1e-2, 1e3, 1.0, log=True),
     FitParam("q_vz_scale", "MPC_Q_VZ / Table 4", "1", 1e-3, 1e1, 1.0, log=True),
     FitParam("q_rate_scale", "MPC_Q_PITCHRT and MPC_Q_ROLLRT / Table 4", "1", 1e-4, 1.0, 1.0, log=True),
-    FitParam("q_yaw_scale", "MPC_Q_YAWRT / Table 4", "1", 1e-4, 1e1, 1.0, log=True),
+    FitParam("q_yaw_scale", "MPC_Q_YAWRT / Table 4", "1", 1e-4, 1e2, 1.0, log=True),
 )
 PARAM_BY_NAME = {p.name: p for p in PARAMS}
 
