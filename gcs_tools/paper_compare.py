@@ -251,7 +251,7 @@ def section(suites: list, fit: dict | None = None, fit_available: bool | None = 
               "unit (Δ); for the quantities that are percentages themselves (the eq. (10) peaks, the adaptive "
               "gain), the difference in points (pt)."]
     if have_fit and fit:
-        lines += ["", _fit_text(fit)]
+        lines += ["", _fit_text(fit), ""] + fit_tables(fit)
     elif have_fit:
         lines += ["", "docs/fit/fit.json not found: no held-out split to report."]
     head = "| number | unit | paper | " + " | ".join(f"{label(n)} | residual" for n, _ in columns) + " |"
@@ -278,3 +278,39 @@ def _fit_text(fit: dict) -> str:
             + (f", {wall:.0f} s wall" if isinstance(wall, (int, float)) else "")
             + f"; held out: {', '.join(held) if held else 'none'} (marked *held out* below: not used by the fit)"
             + (f"; fitted parameters: {ps}" if ps else "") + ".")
+
+
+def fit_tables(fit: dict) -> list[str]:
+    """The fitted values against today's with their ranges (sitl.fit_model.PARAMS), the cost before and after,
+    and the cost with each yaw model (fit.json ``yaw_profile``): the evidence for the model the fit selects."""
+    from sitl.fit_model import PARAMS
+
+    params = fit.get("params", {})
+    today = fit.get("today", {})
+    free = set(fit.get("free", params))
+    lines = ["### The fit", "", "| parameter | what | fitted | today's | range | fitted? |",
+             "|---|---|---|---|---|---|"]
+    for p in PARAMS:
+        if p.name not in params:
+            continue
+        rng = f"{p.lower:.3g} .. {p.upper:.3g}" + (" (log)" if p.log else "")
+        fitted = "yes" if p.name in free else "no (held at today's)"
+        lines.append(f"| `{p.name}` | {p.doc} | {params[p.name]:.4g} | {today.get(p.name, p.today):.4g} | {rng} | "
+                     f"{fitted} |")
+    cost = [(k, fit.get(k)) for k in ("cost_today", "cost_best_start", "cost_fit")]
+    if all(isinstance(v, (int, float)) for _, v in cost):
+        lines += ["", f"Cost (half the sum of squared weighted residuals over the fit's targets, Table 2 trims "
+                      f"within 0.5% as a penalty): today's {cost[0][1]:.3f}, best start {cost[1][1]:.3f}, fitted "
+                      f"{cost[2][1]:.3f}; {fit.get('evaluations', '?')} candidates flown; Table 2 trims' worst "
+                      f"deviation {fit.get('trim_dev_pct', float('nan')):.3f}%."]
+    prof = fit.get("yaw_profile")
+    if prof:
+        lines += ["", "The yaw model (`effects.torque_reaction`, docs/model.md) switched with every other value at "
+                      "the fit: the cost of each model and which of the fit's runs recover.", "",
+                  "| yaw model | share f | cost | runs recovered |", "|---|---|---|---|"]
+        names = {0.0: "drag torque", 0.5: "both (half the spin-up reaction)", 1.0: "motor torque reaction"}
+        for row in prof:
+            rec = row.get("recovered", {})
+            lines.append(f"| {names.get(row['yaw_reaction'], 'share')} | {row['yaw_reaction']:g} | "
+                         f"{row['cost']:.3f} | {sum(bool(v) for v in rec.values())} of {len(rec)} |")
+    return lines

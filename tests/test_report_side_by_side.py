@@ -224,3 +224,18 @@ def test_the_energy_table_trims_the_suites_own_airframe(monkeypatch):
     lines = _energy(Suite("mine", "/somewhere/mine.toml", "paper", {}, mets))
     assert seen and set(seen) == {"/somewhere/mine.toml"}  # case1 has no failure: no trim
     assert any(line.startswith("| case3 | FR, 33% |") and "+5.43" in line for line in lines)
+
+
+def test_the_fit_tables_list_every_fitted_value_and_the_cost_of_each_yaw_model():
+    from gcs_tools.paper_compare import fit_tables
+    from sitl.fit_model import PARAMS, today_values
+
+    fit = {"params": today_values() | {"k_scale": 1.25}, "today": today_values(), "free": ["k_scale"],
+           "cost_today": 3.0, "cost_best_start": 2.5, "cost_fit": 2.0, "evaluations": 9, "trim_dev_pct": 0.1,
+           "yaw_profile": [{"yaw_reaction": 0.0, "cost": 9.0, "recovered": {"a": False, "b": True}},
+                           {"yaw_reaction": 1.0, "cost": 2.0, "recovered": {"a": True, "b": True}}]}
+    text = "\n".join(fit_tables(fit))
+    assert text.count("\n| `") == len(PARAMS)
+    assert "| `k_scale` |" in text and "| 1.25 | 1 |" in text and "no (held at today's)" in text
+    assert "| drag torque | 0 | 9.000 | 1 of 2 |" in text and "| motor torque reaction | 1 | 2.000 | 2 of 2 |" in text
+    assert "fitted 2.000" in text
