@@ -347,7 +347,7 @@ def _peak_distance(s: Suite) -> str:
     return f"within {max(d):.1f} points of the paper's peak power (eq. 10) in every Table 5 column"
 
 
-def _discussion(suites: list[Suite]) -> list[str]:
+def _discussion(suites: list[Suite], fit: dict | None = None) -> list[str]:
     sp = _model_spread()
     by = {s.name: s for s in suites}
     cal = f" (with it our peaks are {_peak_distance(by['calibrated'])})" if "calibrated" in by else ""
@@ -375,7 +375,7 @@ def _discussion(suites: list[Suite]) -> list[str]:
         "rotor first, which is why rotors 1 and 6 part during the transient (they meet again at the Table 2 trim), "
         "and why the mid-left failure (cases 4, 5) shows some yaw where the paper shows none. A quasi-steady "
         "drag-torque yaw (`effects.torque_reaction = 0`) leaves yaw with far less authority on this horizon and "
-        "case 3 then does not settle within 20 s.",
+        "case 3 then does not settle within 20 s." + _yaw_evidence(fit),
         "- **The LQR baseline is not worse on our plant.** With the same model at the failure trim, the same "
         "weights and the same references, the infinite-horizon LQR settles in about a third of the MPC's time and "
         "with a lower RMSE sum in most cases (tables above), although its gain knows nothing of the input limits "
@@ -390,12 +390,24 @@ def _discussion(suites: list[Suite]) -> list[str]:
     return lines
 
 
+def _yaw_evidence(fit: dict | None) -> str:
+    """What the fit says about the yaw model (fit.json ``yaw_profile`` and the fitted share), one sentence."""
+    prof = (fit or {}).get("yaw_profile")
+    f = (fit or {}).get("params", {}).get("yaw_reaction")
+    if not prof or f is None:
+        return ""
+    best = min(prof, key=lambda r: r["cost"])
+    costs = ", ".join(f"{r['cost']:.2f} at f = {r['yaw_reaction']:g}" for r in prof)
+    return (f" The fit (docs/fitting.md) selects a share f = {f:.3f} of the spin-up reaction; with every other "
+            f"fitted value kept, its cost is {costs} (lowest at f = {best['yaw_reaction']:g}; \"The fit\" above).")
+
+
 #: What the known configurations are, for the introduction.
 _ABOUT = {"paper": "Table 4 exactly", "calibrated": "the pitch- and roll-rate weights scaled by 0.003 (see "
           "`autopilot/presets/calibrated.toml` and `bench/calibrate.py`)",
           paper_compare.PAPER_FIT: "the parameters the paper does not publish (yaw model, K, hub geometry, motor caps, "
           "scales of Table 4's weight groups) fitted to its published results by `python -m sitl.fit` "
-          "(docs/fit/fit.json)"}
+          "(docs/fitting.md, docs/fit/fit.json)"}
 
 
 def _configurations(suites: list[Suite]) -> str:
@@ -462,7 +474,7 @@ def write_report(suites: list[Suite], docs: Path, command: str, fit: dict | None
         for path in _figures(s, figdir):
             lines.append(f"![{path.stem}](figures/{path.name})")
         lines.append("")
-    lines += _discussion(suites)
+    lines += _discussion(suites, fit)
     out = docs / "results.md"
     out.write_text("\n".join(lines) + "\n")
     (docs / "results.json").write_text(json.dumps(
