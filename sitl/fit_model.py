@@ -194,7 +194,7 @@ def airframe_toml(base_text: str, af: Airframe, source: str) -> str:
     if n != 1:
         raise ValueError(f"airframe template: position_frd_m found {n} times")
     head = ("# The paper's aircraft with the quantities the paper does not publish FITTED to its published results\n"
-            "# (python -m sitl.fit; docs/results.md, \"Fitted to the paper\"). Entries whose source says \"fitted\"\n"
+            "# (python -m sitl.fit; docs/fitting.md, docs/fit/fit.json). Entries whose source says \"fitted\"\n"
             "# differ from hexa_evtol.toml; every other entry is the same. Written by sitl.fit: do not edit by hand.\n")
     return head + text
 
@@ -202,7 +202,8 @@ def airframe_toml(base_text: str, af: Airframe, source: str) -> str:
 def preset_toml(params: dict[str, float], values: dict[str, float], source: str) -> str:
     """The paper-fit preset: Table 4 with the fitted weight-group scales."""
     lines = ["# Table 4 with one fitted scale per weight group (the paper does not state its weights' units), fitted",
-             f"# to the paper's published results together with the paper-fit airframe: {source}.",
+             "# to the paper's published results together with the paper-fit airframe (docs/fitting.md):",
+             f"# {source}.",
              "# Scales: " + ", ".join(f"{k} {values[k]:.6g}" for k in ("q_vxy_scale", "q_vz_scale", "q_rate_scale",
                                                                        "q_yaw_scale")),
              'description = "Table 4 with fitted weight-group scales (use with the paper-fit airframe)"',
