@@ -241,6 +241,44 @@ def yaw_profile(summary: dict, fractions=(0.0, 0.5, 1.0), duration_s: float | No
     return out
 
 
+def profile(summary: dict, name: str, values: list[float], jobs: int = 2,
+            duration_s: float | None = None) -> list[dict]:
+    """One parameter varied over ``values`` with every other at the summary's (a fit's) values: the fit's
+    cost, every observation (held-out cases included) and which runs recover, per value. Shows how a target
+    answers one parameter, e.g. why a target is missed."""
+    if name not in PARAM_BY_NAME:
+        raise ValueError(f"unknown fit parameter {name!r}; valid: {', '.join(PARAM_BY_NAME)}")
+    chosen = fit_targets(tuple(summary["hold_out"]))
+    jobs_args = [(summary["params"] | {name: float(v)}, TARGET_RUNS, duration_s) for v in values]
+    if jobs > 1:
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
+            evs = list(pool.map(_eval_job, jobs_args))
+    else:
+        evs = [_eval_job(a) for a in jobs_args]
+    out = []
+    for v, ev in zip(values, evs, strict=True):
+        r = np.array([t.residual(ev["obs"].get(t.name, math.nan)) for t in chosen])
+        out.append({name: float(v), "cost": 0.5 * float(r @ r), "recovered": ev["recovered"], "obs": ev["obs"],
+                    "error": ev.get("error")})
+    return out
+
+
+def _profile_lines(name: str, rows: list[dict]) -> list[str]:
+    cols = [c for c in COLUMNS]
+    head = f"{name:>14s} {'cost':>9s} " + " ".join(f"{'sum ' + c:>14s}" for c in cols) + \
+        "  pitch#1  Vy#3   roll#4  gap16  recovered"
+    lines = [head]
+    for r in rows:
+        o = r["obs"]
+        rec = r["recovered"]
+        lines.append(f"{r[name]:14.6g} {r['cost']:9.3f} " + " ".join(f"{o.get('t5.' + c + '.sum', math.nan):14.4f}"
+                                                                    for c in cols)
+                     + f"  {o.get('t5.case1.pitch', math.nan):7.4f} {o.get('t5.case3.vy', math.nan):6.4f} "
+                       f"{o.get('t5.case4.roll', math.nan):6.4f} {o.get('fig5.rotor16_gap', math.nan):6.2f}  "
+                       f"{sum(rec.values())} of {len(rec)}" + (f"  ({r['error']})" if r.get("error") else ""))
+    return lines
+
+
 def write_outputs(summary: dict, root: Path) -> list[Path]:
     """The paper-fit airframe, preset and fit.json under ``root``."""
     af, params = configure(summary["params"])
@@ -270,6 +308,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--runs", default=None, help="only these runs, e.g. case1/ampc/nonlinear,fig5/ampc/lpv "
                                                  "(a reduced fit; default: what the targets need)")
     ap.add_argument("--yaw-profile", action="store_true", help="also the cost with each yaw model")
+    ap.add_argument("--profile", action="append", default=[], metavar="NAME=V1,V2,...",
+                    help="fly the fit (or --from's) with one parameter at each value; repeatable")
+    ap.add_argument("--from", dest="from_json", type=Path, default=None, metavar="FIT.json",
+                    help="skip fitting: take the values and held-out cases of this fit record (with --profile)")
     ap.add_argument("--write", action="store_true", help="write the paper-fit airframe, preset and fit.json")
     ap.add_argument("--root", type=Path, default=ROOT, help="where --write writes (default: this checkout)")
     ap.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -293,11 +335,41 @@ def main(argv: list[str] | None = None) -> int:
             raise CliError(f"--runs: each must be one of {', '.join('/'.join(k) for k in TARGET_RUNS)}")
     log = (lambda *a, **k: print(*a, file=sys.stderr, flush=True)) if args.json else \
         (lambda *a, **k: print(*a, flush=True))
+    profiles = []
+    for spec in args.profile:
+        pname, _, vals = spec.partition("=")
+        try:
+            values = [float(v) for v in vals.split(",") if v.strip()]
+        except ValueError:
+            raise CliError(f"--profile {spec!r}: values must be numbers, NAME=V1,V2,...") from None
+        if pname not in PARAM_BY_NAME or not values:
+            raise CliError(f"--profile {spec!r}: NAME=V1,V2,... with NAME one of {', '.join(PARAM_BY_NAME)}")
+        profiles.append((pname, values))
+    if args.from_json is not None:
+        if args.write:
+            raise CliError("--from takes a fit's record; it does not write one (drop --write)")
+        try:
+            summary = json.loads(args.from_json.read_text())
+            summary["params"], summary["hold_out"]  # noqa: B018 - the keys a profile needs
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise CliError(f"--from {args.from_json}: not a fit record ({exc})") from None
+        out = {}
+        for pname, values in profiles:
+            rows = profile(summary, pname, values, args.jobs, args.duration)
+            out[pname] = rows
+            if not args.json:
+                for line in _profile_lines(pname, rows):
+                    log(line)
+        if args.json:
+            print(json.dumps({"from": str(args.from_json), "profiles": out}))
+        return 0
     summary = run_fit(names, hold_out=hold, seed=args.seed, samples=args.samples, max_nfev=args.max_nfev,
                       jobs=args.jobs, duration_s=args.duration, runs=runs, log=log)
     summary["command"] = "python -m sitl.fit " + " ".join(argv if argv is not None else sys.argv[1:])
     if args.yaw_profile:
         summary["yaw_profile"] = yaw_profile(summary, duration_s=args.duration)
+    for pname, values in profiles:
+        summary.setdefault("profiles", {})[pname] = profile(summary, pname, values, args.jobs, args.duration)
     if args.write:
         for p in write_outputs(summary, args.root):
             log(f"wrote {p}")

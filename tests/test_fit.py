@@ -128,3 +128,19 @@ def test_packaged_airframes_load_by_name_and_a_path_still_loads_a_file(tmp_path)
     assert load_airframe(str(path)) == load_airframe()
     with pytest.raises(OSError):
         load_airframe("no-such-airframe")
+
+
+def test_a_profile_from_a_fit_record_varies_one_parameter_and_refuses_bad_specs(tmp_path, capsys):
+    record = tmp_path / "fit.json"
+    record.write_text(json.dumps({"params": today_values(), "hold_out": ["case2", "case6"]}))
+    rc = fit.main(["--from", str(record), "--profile", "q_rate_scale=1,0.1", "--duration", "1", "--jobs", "1",
+                   "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)["profiles"]["q_rate_scale"]
+    assert [r["q_rate_scale"] for r in out] == [1.0, 0.1]
+    assert out[0]["obs"]["t5.case1.pitch"] != out[1]["obs"]["t5.case1.pitch"]  # the weight moves the gust's RMSE
+    assert all(len(r["recovered"]) == 9 for r in out)
+    for argv in (["--from", str(record), "--profile", "mass=1"], ["--from", str(record), "--profile", "k_scale=a"],
+                 ["--from", str(tmp_path / "none.json"), "--profile", "k_scale=1"],
+                 ["--from", str(record), "--write"]):
+        assert fit.run_cli(lambda argv=argv: fit.main(argv)) == 2
