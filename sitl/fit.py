@@ -219,7 +219,7 @@ def run_fit(free_names: list[str], *, hold_out: tuple[str, ...] = DEFAULT_HOLD_O
     return {
         "command": None,  # main() fills in the command line
         "seed": seed, "samples": samples, "max_nfev": max_nfev, "jobs": jobs, "duration_s": duration_s,
-        "hold_out": list(hold_out), "free": list(free_names),
+        "held_out": list(hold_out), "free": list(free_names),
         "params": {p.name: fitted[p.name] for p in PARAMS},
         "today": today_values(),
         "cost_today": costs[0], "cost_best_start": costs[best], "cost_fit": cost_fit,
@@ -232,7 +232,7 @@ def run_fit(free_names: list[str], *, hold_out: tuple[str, ...] = DEFAULT_HOLD_O
 def yaw_profile(summary: dict, fractions=(0.0, 0.5, 1.0), duration_s: float | None = None) -> list[dict]:
     """The fit's cost with the yaw model switched (drag 0, both 0.5, reaction 1), the rest at the fit: the
     evidence for the model the fit selects."""
-    chosen = fit_targets(tuple(summary["hold_out"]))
+    chosen = fit_targets(tuple(summary["held_out"]))
     out = []
     for f in fractions:
         ev = evaluate(summary["params"] | {"yaw_reaction": f}, runs_for(chosen), duration_s)
@@ -248,7 +248,7 @@ def profile(summary: dict, name: str, values: list[float], jobs: int = 2,
     answers one parameter, e.g. why a target is missed."""
     if name not in PARAM_BY_NAME:
         raise ValueError(f"unknown fit parameter {name!r}; valid: {', '.join(PARAM_BY_NAME)}")
-    chosen = fit_targets(tuple(summary["hold_out"]))
+    chosen = fit_targets(tuple(summary["held_out"]))
     jobs_args = [(summary["params"] | {name: float(v)}, TARGET_RUNS, duration_s) for v in values]
     if jobs > 1:
         with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
@@ -283,7 +283,7 @@ def write_outputs(summary: dict, root: Path) -> list[Path]:
     """The paper-fit airframe, preset and fit.json under ``root``."""
     af, params = configure(summary["params"])
     source = (f"fitted to the paper's published results (Table 5, peak powers, fig5, max speeds; held out: "
-              f"{', '.join(summary['hold_out'])}) by python -m sitl.fit, seed {summary['seed']}")
+              f"{', '.join(summary['held_out'])}) by python -m sitl.fit, seed {summary['seed']}")
     base = resources.files("evtol.data").joinpath("hexa_evtol.toml").read_text()
     paths = [root / "evtol" / "data" / "paper-fit.toml", root / "autopilot" / "presets" / "paper-fit.toml",
              root / "docs" / "fit" / "fit.json"]
@@ -350,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
             raise CliError("--from takes a fit's record; it does not write one (drop --write)")
         try:
             summary = json.loads(args.from_json.read_text())
-            summary["params"], summary["hold_out"]  # noqa: B018 - the keys a profile needs
+            summary["params"], summary["held_out"]  # noqa: B018 - the keys a profile needs
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise CliError(f"--from {args.from_json}: not a fit record ({exc})") from None
         out = {}

@@ -132,7 +132,7 @@ def test_packaged_airframes_load_by_name_and_a_path_still_loads_a_file(tmp_path)
 
 def test_a_profile_from_a_fit_record_varies_one_parameter_and_refuses_bad_specs(tmp_path, capsys):
     record = tmp_path / "fit.json"
-    record.write_text(json.dumps({"params": today_values(), "hold_out": ["case2", "case6"]}))
+    record.write_text(json.dumps({"params": today_values(), "held_out": ["case2", "case6"]}))
     rc = fit.main(["--from", str(record), "--profile", "q_rate_scale=1,0.1", "--duration", "1", "--jobs", "1",
                    "--json"])
     assert rc == 0
