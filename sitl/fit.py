@@ -22,9 +22,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
+import threading
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from importlib import resources
 from multiprocessing import get_context
@@ -76,6 +77,11 @@ def runs_for(chosen: list[Target]) -> tuple[tuple[str, str, str], ...]:
     return tuple(k for k in TARGET_RUNS if k in need)
 
 
+def _pool(jobs: int):
+    """``jobs`` spawned worker processes (multiprocessing.Pool, so ``terminate`` ends them), None for 1."""
+    return get_context("spawn").Pool(jobs) if jobs > 1 else None
+
+
 def _eval_job(args: tuple) -> dict:
     """One candidate in a worker. A candidate the model cannot fly (an exception in a run) scores every target
     at its cap and says why in the log, instead of stopping the fit."""
@@ -96,7 +102,7 @@ class Problem:
     chosen: list[Target]
     runs: tuple[tuple[str, str, str], ...]
     duration_s: float | None
-    pool: ProcessPoolExecutor | None
+    pool: object | None  # a multiprocessing Pool (map), or None to fly in this process
     cache: dict = field(default_factory=dict)
     log: object = print
     evaluations: int = 0
@@ -115,7 +121,8 @@ class Problem:
         keys = [tuple(np.round(np.asarray(z, dtype=float), 12)) for z in zs]
         todo = [k for k in dict.fromkeys(keys) if k not in self.cache]
         jobs = [(self.values(np.array(k)), self.runs, self.duration_s) for k in todo]
-        results = list(self.pool.map(_eval_job, jobs)) if self.pool is not None else [_eval_job(j) for j in jobs]
+        results = (self.pool.map(_eval_job, jobs, chunksize=1) if self.pool is not None
+                   else [_eval_job(j) for j in jobs])
         for k, ev in zip(todo, results, strict=True):
             self.evaluations += 1
             res = self.residuals_of(ev)
@@ -176,8 +183,7 @@ def run_fit(free_names: list[str], *, hold_out: tuple[str, ...] = DEFAULT_HOLD_O
     run_keys = runs_for(chosen) if runs is None else tuple(runs)
     chosen = [t for t in chosen if set(runs_for([t])) <= set(run_keys)]
     fixed = {n: v for n, v in today_values().items() if n not in free_names}
-    ctx = get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) if jobs > 1 else None
+    pool = _pool(jobs)
     try:
         prob = Problem(free, fixed, chosen, run_keys, duration_s, pool, log=log)
         known = [np.array([p.z(v[p.name]) for p in free]) for v in known_starts()]
@@ -205,8 +211,9 @@ def run_fit(free_names: list[str], *, hold_out: tuple[str, ...] = DEFAULT_HOLD_O
         fitted = prob.values(z_fit)
         final = evaluate(fitted, TARGET_RUNS if runs is None else run_keys, duration_s)
     finally:
-        if pool is not None:
-            pool.shutdown()
+        if pool is not None:  # also on Ctrl-C or SIGTERM (main): no worker outlives the fit
+            pool.terminate()
+            pool.join()
     all_t = targets()
     rows = []
     for t in all_t:
@@ -250,11 +257,13 @@ def profile(summary: dict, name: str, values: list[float], jobs: int = 2,
         raise ValueError(f"unknown fit parameter {name!r}; valid: {', '.join(PARAM_BY_NAME)}")
     chosen = fit_targets(tuple(summary["held_out"]))
     jobs_args = [(summary["params"] | {name: float(v)}, TARGET_RUNS, duration_s) for v in values]
-    if jobs > 1:
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
-            evs = list(pool.map(_eval_job, jobs_args))
-    else:
-        evs = [_eval_job(a) for a in jobs_args]
+    pool = _pool(jobs)
+    try:
+        evs = pool.map(_eval_job, jobs_args, chunksize=1) if pool is not None else [_eval_job(a) for a in jobs_args]
+    finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
     out = []
     for v, ev in zip(values, evs, strict=True):
         r = np.array([t.residual(ev["obs"].get(t.name, math.nan)) for t in chosen])
@@ -318,8 +327,14 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _exit_on_sigterm(signum, frame) -> None:
+    raise SystemExit(128 + signum)  # unwinds through run_fit's finally: the workers are terminated
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if threading.current_thread() is threading.main_thread() and argv is None:
+        signal.signal(signal.SIGTERM, _exit_on_sigterm)
     names = [n.strip() for n in args.params.split(",") if n.strip()]
     unknown = [n for n in names if n not in PARAM_BY_NAME]
     if unknown or not names:

@@ -36,7 +36,8 @@ def test_package_never_imports_the_forbidden_packages(package, forbidden):
 
 def test_only_the_in_process_harness_and_its_clis_import_the_autopilot():
     users = {f for f, names in _imports("sitl").items() if "autopilot" in names}
-    assert users <= {"sitl/harness.py", "sitl/run.py", "sitl/campaign.py"}, users
+    # sitl.fit flies candidates in process as sitl.run does (fit_model builds their airframe and preset).
+    assert users <= {"sitl/harness.py", "sitl/run.py", "sitl/campaign.py", "sitl/fit.py", "sitl/fit_model.py"}, users
 
 
 def test_the_plant_process_does_not_load_the_autopilot():
