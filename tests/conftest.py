@@ -14,6 +14,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import re  # noqa: E402
+import signal  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -26,6 +27,13 @@ from evtol.lpv import LPVFamily, build_family  # noqa: E402
 from evtol.trim import Trim, trim  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+
+# Tests stop the processes they start with SIGINT (Ctrl-C), as a user would. A suite started in the
+# background of a non-interactive shell (`make test &`, nohup) inherits SIGINT as ignored, and an ignored
+# signal stays ignored across exec, so those children could not be stopped. A handled signal is reset to its
+# default on exec: restore Python's own handler here, in the pytest process and in every xdist worker.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session")
