@@ -375,7 +375,7 @@ def _discussion(suites: list[Suite], fit: dict | None = None) -> list[str]:
         "rotor first, which is why rotors 1 and 6 part during the transient (they meet again at the Table 2 trim), "
         "and why the mid-left failure (cases 4, 5) shows some yaw where the paper shows none. A quasi-steady "
         "drag-torque yaw (`effects.torque_reaction = 0`) leaves yaw with far less authority on this horizon and "
-        "case 3 then does not settle within 20 s." + _yaw_evidence(fit),
+        "case 3 then does not settle within 20 s." + _rotor16_on_fit(by) + _yaw_evidence(fit),
         "- **The LQR baseline is not worse on our plant.** With the same model at the failure trim, the same "
         "weights and the same references, the infinite-horizon LQR settles in about a third of the MPC's time and "
         "with a lower RMSE sum in most cases (tables above), although its gain knows nothing of the input limits "
@@ -388,6 +388,17 @@ def _discussion(suites: list[Suite], fit: dict | None = None) -> list[str]:
         "",
     ]
     return lines
+
+
+def _rotor16_on_fit(by: dict) -> str:
+    """How far rotors 1 and 6 part through fig5 on each configuration of this run (one sentence)."""
+    gaps = []
+    for name, s in by.items():
+        r = s.results.get(_key("fig5"))
+        if r is not None:
+            n = r.x[:, X_ROTOR]
+            gaps.append(f"`{name}` {float(np.max(np.abs(n[:, 0] - n[:, 5]))):.2f} rad/s")
+    return f" Through fig5 rotors 1 and 6 part by at most: {', '.join(gaps)}." if len(gaps) > 1 else ""
 
 
 def _yaw_evidence(fit: dict | None) -> str:
