@@ -25,7 +25,7 @@ from gcs_tools import paper_compare
 
 # The paper's published numbers and the adaptive-gain measure live in sitl.paper_targets (sitl.fit fits to them).
 from sitl.paper_targets import CHANNELS as _CHANNELS
-from sitl.paper_targets import PAPER_TABLE5, TAGS, adaptive_gain
+from sitl.paper_targets import PAPER_TABLE5, TAGS, adaptive_gain, rotor16_gap_rad_s
 from sitl.paper_targets import paper_rmse as _paper_rmse
 
 RUNS = [("fig5", "ampc", "nonlinear"), ("fig5", "ampc", "lpv"), ("case1", "ampc", "nonlinear"),
@@ -213,7 +213,7 @@ def _claims(s: Suite) -> list[tuple[str, bool, str]]:
                 rel < 0.25, f"peak V_z drop differs by {100 * rel:.1f}%; RMSE sums {f5['rmse']['sum']:.4f} vs "
                 f"{f5l['rmse']['sum']:.4f}"))
     n = r[_key("fig5")].x[:, X_ROTOR]
-    d16 = float(np.max(np.abs(n[:, 0] - n[:, 5])))
+    d16 = rotor16_gap_rad_s(r[_key("fig5")])
     out.append(("fig5: rotors 1 (FR) and 6 (RL) stay together", d16 < 2.0,
                 f"max abs(n1 - n6) = {d16:.2f} rad/s (final {abs(n[-1, 0] - n[-1, 5]):.3f} rad/s)"))
     g = adaptive_gain(m[_key("case3")]["rmse"], m[_key("case3", "mpc")]["rmse"])
@@ -396,8 +396,7 @@ def _rotor16_on_fit(by: dict) -> str:
     for name, s in by.items():
         r = s.results.get(_key("fig5"))
         if r is not None:
-            n = r.x[:, X_ROTOR]
-            gaps.append(f"`{name}` {float(np.max(np.abs(n[:, 0] - n[:, 5]))):.2f} rad/s")
+            gaps.append(f"`{name}` {rotor16_gap_rad_s(r):.2f} rad/s")
     return f" Through fig5 rotors 1 and 6 part by at most: {', '.join(gaps)}." if len(gaps) > 1 else ""
 
 

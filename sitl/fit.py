@@ -236,27 +236,24 @@ def run_fit(free_names: list[str], *, hold_out: tuple[str, ...] = DEFAULT_HOLD_O
     }
 
 
-def yaw_profile(summary: dict, fractions=(0.0, 0.5, 1.0), duration_s: float | None = None) -> list[dict]:
-    """The fit's cost with the yaw model switched (drag 0, both 0.5, reaction 1), the rest at the fit: the
-    evidence for the model the fit selects."""
-    chosen = fit_targets(tuple(summary["held_out"]))
-    out = []
-    for f in fractions:
-        ev = evaluate(summary["params"] | {"yaw_reaction": f}, runs_for(chosen), duration_s)
-        r = np.array([t.residual(ev["obs"].get(t.name, math.nan)) for t in chosen])
-        out.append({"yaw_reaction": f, "cost": 0.5 * float(r @ r), "recovered": ev["recovered"]})
-    return out
+def yaw_profile(summary: dict, fractions=(0.0, 0.5, 1.0), duration_s: float | None = None,
+                jobs: int = 1) -> list[dict]:
+    """The fit's cost with the yaw model switched (drag 0, both 0.5, reaction 1), the rest at the fit, over
+    the fit's own runs: the evidence for the model the fit selects."""
+    runs = runs_for(fit_targets(tuple(summary["held_out"])))
+    rows = profile(summary, "yaw_reaction", list(fractions), jobs, duration_s, runs=runs)
+    return [{"yaw_reaction": r["yaw_reaction"], "cost": r["cost"], "recovered": r["recovered"]} for r in rows]
 
 
 def profile(summary: dict, name: str, values: list[float], jobs: int = 2,
-            duration_s: float | None = None) -> list[dict]:
+            duration_s: float | None = None, runs: tuple = TARGET_RUNS) -> list[dict]:
     """One parameter varied over ``values`` with every other at the summary's (a fit's) values: the fit's
-    cost, every observation (held-out cases included) and which runs recover, per value. Shows how a target
-    answers one parameter, e.g. why a target is missed."""
+    cost, every observation of ``runs`` (default all, held-out cases included) and which runs recover, per
+    value. Shows how a target answers one parameter, e.g. why a target is missed."""
     if name not in PARAM_BY_NAME:
         raise ValueError(f"unknown fit parameter {name!r}; valid: {', '.join(PARAM_BY_NAME)}")
     chosen = fit_targets(tuple(summary["held_out"]))
-    jobs_args = [(summary["params"] | {name: float(v)}, TARGET_RUNS, duration_s) for v in values]
+    jobs_args = [(summary["params"] | {name: float(v)}, runs, duration_s) for v in values]
     pool = _pool(jobs)
     try:
         evs = pool.map(_eval_job, jobs_args, chunksize=1) if pool is not None else [_eval_job(a) for a in jobs_args]
@@ -365,9 +362,10 @@ def main(argv: list[str] | None = None) -> int:
             raise CliError("--from takes a fit's record; it does not write one (drop --write)")
         try:
             summary = json.loads(args.from_json.read_text())
-            summary["params"], summary["held_out"]  # noqa: B018 - the keys a profile needs
-        except (OSError, ValueError, KeyError, TypeError) as exc:
+        except (OSError, ValueError) as exc:
             raise CliError(f"--from {args.from_json}: not a fit record ({exc})") from None
+        if not (isinstance(summary, dict) and isinstance(summary.get("params"), dict) and "held_out" in summary):
+            raise CliError(f"--from {args.from_json}: not a fit record (needs params and held_out)")
         out = {}
         for pname, values in profiles:
             rows = profile(summary, pname, values, args.jobs, args.duration)
@@ -382,7 +380,7 @@ def main(argv: list[str] | None = None) -> int:
                       jobs=args.jobs, duration_s=args.duration, runs=runs, log=log)
     summary["command"] = "python -m sitl.fit " + " ".join(argv if argv is not None else sys.argv[1:])
     if args.yaw_profile:
-        summary["yaw_profile"] = yaw_profile(summary, duration_s=args.duration)
+        summary["yaw_profile"] = yaw_profile(summary, duration_s=args.duration, jobs=args.jobs)
     for pname, values in profiles:
         summary.setdefault("profiles", {})[pname] = profile(summary, pname, values, args.jobs, args.duration)
     if args.write:

@@ -192,12 +192,18 @@ def observe(metrics: dict, fig5: object | None = None) -> dict[str, float]:
         st = metrics[FIG5]["settle_time_s"]
         obs["fig5.settle_s"] = math.inf if st is None else float(st)
     if fig5 is not None:
-        n = np.asarray(fig5.x[:, X_ROTOR], dtype=float)
-        obs["fig5.rotor16_gap"] = float(np.max(np.abs(n[:, 0] - n[:, 5]))) if np.all(np.isfinite(n)) else math.inf
+        obs["fig5.rotor16_gap"] = rotor16_gap_rad_s(fig5)
     if COLUMNS["case3"] in metrics and COLUMNS["case3_mpc"] in metrics:
         g = adaptive_gain(metrics[COLUMNS["case3"]]["rmse"], metrics[COLUMNS["case3_mpc"]]["rmse"])
         obs["gain.failure_pct"] = math.nan if g["failure_sum"][2] is None else float(g["failure_sum"][2])
     return obs
+
+
+def rotor16_gap_rad_s(result) -> float:
+    """Largest |n1 - n6| over a run (RunResult), rad/s; inf if a rotor speed is not finite. Rotor 6 is the
+    failed rotor 1's counter-rotating partner: the paper's fig5 has them on one trajectory."""
+    n = np.asarray(result.x[:, X_ROTOR], dtype=float)
+    return float(np.max(np.abs(n[:, 0] - n[:, 5]))) if np.all(np.isfinite(n)) else math.inf
 
 
 def residual_vector(obs: dict[str, float], chosen: list[Target]) -> np.ndarray:
