@@ -4,7 +4,7 @@ VENV := .venv
 VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test demo lint bench report clean
+.PHONY: venv test demo lint bench report dialect clean
 
 venv: $(STAMP)
 
@@ -43,6 +43,11 @@ bench: $(STAMP)
 # Reproduce the paper's experiments: writes docs/results.md and docs/figures/*.png.
 report: $(STAMP)
 	$(VPY) -m gcs_tools report
+
+# PROTOCOL_VERSION (300), which pymavlink 2.4.50 does not define: regenerate autopilot/gcs/dialect/protocol_version.py
+# from its XML with pymavlink's mavgen. Run as a script, so it works even when the module it rewrites is broken.
+dialect: $(STAMP)
+	$(VPY) autopilot/gcs/dialect/regenerate.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info

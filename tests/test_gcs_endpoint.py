@@ -28,6 +28,7 @@ from autopilot.gcs import (
     _statustext_chunks,
     ned_to_global,
 )
+from autopilot.gcs.dialect import decode_protocol_version
 from autopilot.params import to_float32
 from autopilot.tunables import default_store
 from autopilot.vehicle_api import (
@@ -787,20 +788,34 @@ def test_default_config_uses_px4_sitl_ports() -> None:
     assert (cfg.system_id, cfg.component_id) == (1, 1)
 
 
+def _index(inbox: list, m) -> int:
+    """Where message ``m`` itself (not an equal one) sits in ``inbox``."""
+    return next(i for i, x in enumerate(inbox) if x is m)
+
+
 def test_what_qgroundcontrol_asks_on_connecting_is_answered_without_text_to_the_pilot(rig: Rig) -> None:
     """QGroundControl's connect conversation, in its order: heartbeat as a GCS, PROTOCOL_VERSION (both
     ways), AUTOPILOT_VERSION, COMPONENT_METADATA / COMPONENT_INFORMATION, HOME_POSITION, SYSTEM_TIME,
-    BATTERY_STATUS, the three mission lists, the parameters. Each is answered as current PX4 answers it
-    (UNSUPPORTED for what this vehicle does not serve), and none puts a STATUSTEXT in front of the pilot."""
+    BATTERY_STATUS, the three mission lists, the parameters. Each is answered as PX4 answers it (ACCEPTED and
+    PROTOCOL_VERSION 200 both ways; UNSUPPORTED for what this vehicle does not serve), and none puts a
+    STATUSTEXT in front of the pilot."""
     since = rig.mark()
     rig.gcs.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-    # PROTOCOL_VERSION (300) is deprecated and not in pymavlink's definitions: UNSUPPORTED both ways, as current
-    # PX4 answers; QGroundControl then speaks MAVLink 2 because AUTOPILOT_VERSION advertises it (below).
-    rig.command(mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION, 1)
-    rig.ack_for(mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION, since, mavlink.MAV_RESULT_UNSUPPORTED)
+    # PROTOCOL_VERSION (300) is not in pymavlink 2.4.50's definitions; the endpoint sends it from the generated
+    # dialect, after the ACK, both ways. Our ardupilotmega parser hands it on as UNKNOWN_300: the dialect's
+    # parser reads it. QGroundControl takes max_version >= 200 as "speak MAVLink 2".
+    for command, param1 in ((mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION, 1), (mavlink.MAV_CMD_REQUEST_MESSAGE, 300)):
+        mark = rig.mark()
+        rig.command(command, param1)
+        ack = rig.ack_for(command, mark, mavlink.MAV_RESULT_ACCEPTED)
+        frame = rig.expect("UNKNOWN_300", since=mark)
+        assert _index(rig.inbox, ack) < _index(rig.inbox, frame)
+        pv = decode_protocol_version(frame.get_msgbuf())
+        assert pv is not None and (pv.get_srcSystem(), pv.get_srcComponent()) == (1, 1)
+        assert (pv.version, pv.min_version, pv.max_version) == (200, 200, 200)
+        assert list(pv.spec_version_hash) == [0] * 8 and list(pv.library_version_hash) == [0] * 8
+        assert len(rig.collect("UNKNOWN_300", mark)) == 1
     since_pv = rig.mark()
-    rig.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 300)
-    rig.ack_for(mavlink.MAV_CMD_REQUEST_MESSAGE, since_pv, mavlink.MAV_RESULT_UNSUPPORTED)
     rig.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
     caps = rig.expect("AUTOPILOT_VERSION", since=since_pv).capabilities
     assert caps & mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2

@@ -26,6 +26,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from autopilot.gcs import GcsConfig, GcsEndpoint, LinkConfig
 from autopilot.gcs import cli as gcs_cli
 from autopilot.gcs import signing as ap_signing
+from autopilot.gcs.dialect import decode_protocol_version
 from autopilot.gcs.signing import SetupAction, SigningKey, SigningKeyError, load_key_file, setup_signing_action
 from autopilot.tunables import default_store
 from gcs_tools import signing as tool_signing
@@ -251,6 +252,32 @@ def test_everything_the_vehicle_sends_is_signed_with_the_key():
         assert all(d[0] == mavlink.PROTOCOL_MARKER_V2 and d[2] & mavlink.MAVLINK_IFLAG_SIGNED for d in gcs.raw_in)
         assert gcs.parser.signing.badsig_count == 0 and gcs.parser.signing.goodsig_count >= len(gcs.raw_in)
         assert not gcs.of("BAD_DATA") and {"HEARTBEAT", "ATTITUDE"} <= {m.get_type() for m in gcs.inbox}
+
+
+def _signing_timestamp(frame: bytes) -> int:
+    """The 48-bit timestamp of a signed MAVLink 2 frame (10 us units since 2015)."""
+    return int.from_bytes(frame[-12:-6], "little")
+
+
+def test_protocol_version_from_the_generated_dialect_carries_a_valid_signature_both_ways():
+    """PROTOCOL_VERSION (300) is no ardupilotmega message: the station's parser hands it on as UNKNOWN_300
+    without looking at its signature, so the dialect's parser checks it: valid with the key, not with another,
+    signed after the ACK by the same encoder (its timestamp is later)."""
+    with signed_rig() as (rig, gcs):
+        for command, param1 in ((mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION, 1), (mavlink.MAV_CMD_REQUEST_MESSAGE, 300)):
+            since = len(gcs.inbox)
+            gcs.send(mavlink.MAVLink_command_long_message(1, 1, command, 0, param1, 0, 0, 0, 0, 0, 0))
+            rig.until(lambda since=since: gcs.of("UNKNOWN_300", since))
+            [ack] = gcs.of("COMMAND_ACK", since, lambda m, c=command: m.command == c)
+            [frame] = gcs.of("UNKNOWN_300", since)
+            assert ack.result == mavlink.MAV_RESULT_ACCEPTED and ack.get_signed()
+            raw = bytes(frame.get_msgbuf())
+            assert raw[0] == mavlink.PROTOCOL_MARKER_V2 and raw[2] & mavlink.MAVLINK_IFLAG_SIGNED
+            assert _signing_timestamp(raw) > _signing_timestamp(bytes(ack.get_msgbuf()))
+            pv = decode_protocol_version(raw, secret_key=KEY)
+            assert pv is not None and (pv.version, pv.max_version) == (200, 200)
+            assert decode_protocol_version(raw, secret_key=hashlib.sha256(b"another key").digest()) is None
+        assert rig.ep.stats.handler_errors == 0 and gcs.parser.signing.badsig_count == 0
 
 
 def _attack_packets(rng: np.random.Generator, legit: list[bytes], n: int = 1000) -> list[tuple[str, bytes]]:

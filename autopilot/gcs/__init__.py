@@ -20,8 +20,10 @@ sends the telemetry streams that are due at their rates in sim time. Nothing her
 clock, so a test drives time explicitly and every run is deterministic.
 
 Encoding and decoding use pymavlink's generated MAVLink 2 classes (the ardupilotmega dialect, a
-superset of common that also holds ESC_TELEMETRY_1_TO_4/5_TO_8); the sockets are ours because no
-mavutil connection binds a fixed local port and sends to a default remote before a client appears.
+superset of common that also holds ESC_TELEMETRY_1_TO_4/5_TO_8, and for PROTOCOL_VERSION, which
+pymavlink 2.4.50 does not define, a one-message dialect generated here with pymavlink's mavgen); the
+sockets are ours because no mavutil connection binds a fixed local port and sends to a default remote
+before a client appears.
 
 Modules (split as PX4 splits its mavlink module):
 
@@ -36,7 +38,11 @@ Modules (split as PX4 splits its mavlink module):
 - ``stream_schedule``: ``StreamScheduler``: which stream is due on which destination, the telemetry
   snapshot of the poll, the heartbeat on a state change, building and sending the due streams.
 - ``param_protocol``: PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET, PARAM_VALUE batching.
-- ``command_protocol``: COMMAND_LONG / COMMAND_INT / SET_MODE, the vehicle commands, ACKs, pending commands.
+- ``command_protocol``: COMMAND_LONG / COMMAND_INT / SET_MODE, the vehicle commands, ACKs, pending commands,
+  AUTOPILOT_VERSION and PROTOCOL_VERSION.
+- ``dialect``: PROTOCOL_VERSION (300): its XML, pymavlink's mavgen output for it, the regeneration
+  (``python -m autopilot.gcs.dialect``) and ``decode_protocol_version`` for frames an ardupilotmega parser
+  cannot read.
 - ``mission_ftp``: the empty mission protocol and the FTP NAK.
 - ``streams``: the stream table and the message builders (pure functions of a snapshot and the time).
 - ``statustext``: STATUSTEXT chunking and encoding, the state-change texts.

@@ -13,8 +13,8 @@ Counters: commands_received, commands_ignored_other_target, commands_unsupported
 pending_timeouts, late_completions (and handler_errors through ``on_error``).
 
 Handlers: ``(link, Command) -> (CommandOutcome | PendingCommand, messages to send after the ACK)``.
-This module handles the vehicle commands (arm, takeoff, land, set mode, inject failure) and
-AUTOPILOT_VERSION; the endpoint registers the stream commands (message intervals, REQUEST_MESSAGE).
+This module handles the vehicle commands (arm, takeoff, land, set mode, inject failure), AUTOPILOT_VERSION
+and PROTOCOL_VERSION; the endpoint registers the stream commands (message intervals, REQUEST_MESSAGE).
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from autopilot.gcs.config import GcsConfig, GcsStats
+from autopilot.gcs.dialect import protocol_version
 from autopilot.gcs.links import Sender, UdpLink
 from autopilot.params import ParamStore
 from autopilot.vehicle_api import (
@@ -41,6 +42,11 @@ PX4_FORCE_MAGIC = 21196
 """MAV_CMD_COMPONENT_ARM_DISARM param2 value that forces arming/disarming (PX4 and MAVLink)."""
 
 _CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+
+MAVLINK2_X100 = 200
+"""MAVLink 2 as PROTOCOL_VERSION counts versions (version number x 100): the only one this endpoint sends."""
+NO_GIT_HASH = (0,) * 8
+"""PROTOCOL_VERSION's 8 hash bytes when no git hash identifies what they stand for (unknown)."""
 
 FLIGHT_COMMANDS = frozenset({
     mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
@@ -104,6 +110,23 @@ def autopilot_version_message(config: GcsConfig) -> mavlink.MAVLink_autopilot_ve
     uid = int.from_bytes(b"evtolsim", "big") ^ config.system_id
     return mavlink.MAVLink_autopilot_version_message(
         caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid, [0] * 18
+    )
+
+
+def protocol_version_message() -> protocol_version.MAVLink_protocol_version_message:
+    """PROTOCOL_VERSION (300, generated dialect ``autopilot.gcs.dialect``): MAVLink 2 now, at least, at most.
+
+    - version, max_version: 200 (x100): every frame the endpoint sends is MAVLink 2 (its encoders are the v20
+      dialect's; signing needs MAVLink 2). QGroundControl reads max_version and speaks MAVLink 2 at >= 200.
+    - min_version: 200, not PX4's 100. The parser reads a MAVLink 1 frame from a ground station (signing off),
+      but every answer is MAVLink 2, so a MAVLink 1 only peer could read none of them; PX4 says 100 because it
+      can switch a link to MAVLink 1.
+    - spec_version_hash: zeros (unknown). The definitions are pymavlink 2.4.50's copy of ArduPilot's XML plus
+      ``protocol_version.xml``; no git commit of the MAVLink definitions names them (PX4 sends zeros here too).
+    - library_version_hash: zeros (unknown). pymavlink comes from PyPI as version 2.4.50, without a git hash.
+    """
+    return protocol_version.MAVLink_protocol_version_message(
+        MAVLINK2_X100, MAVLINK2_X100, MAVLINK2_X100, NO_GIT_HASH, NO_GIT_HASH
     )
 
 
@@ -346,7 +369,6 @@ class CommandProtocol:
         return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), [autopilot_version_message(self._cfg)]
 
     def _cmd_request_protocol_version(self, lk: Sender, cmd: Command) -> CommandReply:
-        """MAV_CMD_REQUEST_PROTOCOL_VERSION: UNSUPPORTED, without text. The PROTOCOL_VERSION message (300) is
-        deprecated and gone from the MAVLink definitions pymavlink 2.4.50 carries, and PX4 no longer answers
-        it; QGroundControl then takes MAVLink 2 from AUTOPILOT_VERSION's capability bits (docs/clients.md)."""
-        return final(mavlink.MAV_RESULT_UNSUPPORTED)
+        """MAV_CMD_REQUEST_PROTOCOL_VERSION: ACCEPTED, then one PROTOCOL_VERSION (``protocol_version_message``),
+        whatever param1 says (1, 'all nodes', is the only value defined), and no text."""
+        return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), [protocol_version_message()]

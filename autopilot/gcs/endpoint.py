@@ -40,8 +40,10 @@ from autopilot.gcs.command_protocol import (
     as_int,
     autopilot_version_message,
     final,
+    protocol_version_message,
 )
 from autopilot.gcs.config import GcsConfig, GcsStats
+from autopilot.gcs.dialect import protocol_version
 from autopilot.gcs.links import Sender, UdpLink
 from autopilot.gcs.mission_ftp import MissionFtp
 from autopilot.gcs.param_protocol import ParamProtocol, param_value_message
@@ -57,8 +59,9 @@ _log = logging.getLogger("autopilot.gcs")
 
 _MAX_INTERVAL_US = 2**31 - 1  # MESSAGE_INTERVAL.interval_us is an int32
 #: Messages a ground station asks for on connecting that this vehicle does not serve (ids: pymavlink 2.4.50
-#: has no definitions for them): PROTOCOL_VERSION 300, COMPONENT_INFORMATION 395, COMPONENT_METADATA 397.
-_NOT_SERVED = frozenset((300, 395, 397))
+#: has no definitions for them): COMPONENT_INFORMATION 395, COMPONENT_METADATA 397. (PROTOCOL_VERSION 300,
+#: not in pymavlink 2.4.50 either, is served from the generated dialect ``autopilot.gcs.dialect``.)
+_NOT_SERVED = frozenset((395, 397))
 _REQUIRED_PARAMS = STREAM_RATE_PARAMS + ("SYS_FAILURE_EN", "SYS_FAIL_PWR", "MIS_TAKEOFF_ALT", "HOME_ALT_M")
 _EXPIRE_EVERY_S = 0.25  # peers and the controller are looked at this often (monotonic s)
 _SIGNING_CLOCK_EVERY_S = 1.0  # signing timestamps are brought up to the wall clock this often
@@ -431,6 +434,8 @@ class GcsEndpoint:
         msg_id = as_int(cmd.p[0])
         if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), [autopilot_version_message(self._cfg)]
+        if msg_id == protocol_version.MAVLINK_MSG_ID_PROTOCOL_VERSION:
+            return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), [protocol_version_message()]
         if msg_id == mavlink.MAVLINK_MSG_ID_PARAM_VALUE:
             index = as_int(cmd.p[1])
             if index is None or not 0 <= index < self._params.count:
@@ -447,9 +452,8 @@ class GcsEndpoint:
                 return final(mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
             return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), built
         if msg_id in _NOT_SERVED:
-            # PROTOCOL_VERSION (deprecated, not in pymavlink's definitions) and the component metadata (a
-            # general metadata file over MAVLink FTP) are not served: UNSUPPORTED, as the command protocol
-            # says for a feature the vehicle does not have, and no text to the pilot.
+            # The component metadata (a general metadata file over MAVLink FTP) is not served: UNSUPPORTED,
+            # as the command protocol says for a feature the vehicle does not have, and no text to the pilot.
             return final(mavlink.MAV_RESULT_UNSUPPORTED)
         # A message the vehicle does not have: DENIED (the command is supported, its parameter is not), once,
         # without a STATUSTEXT (a ground station asks for many messages on connecting; the pilot need not
