@@ -51,6 +51,7 @@ from evtol.wire.motor_bus import EscCommand, EscElectrical, EscStatus, MotorBusC
 #: connections fail within a second of being made (a full CAN hub, a plant that closes at once).
 RECONNECT_MIN_S = 0.05
 RECONNECT_MAX_S = 0.5
+_ARMED = (True,) * N_ROTORS  # every ESC command armed, as always: the flight core's u says what each motor does
 
 
 class LinkState(enum.Enum):
@@ -438,8 +439,7 @@ class Autopilot:
     def _send(self, k: int, u: np.ndarray) -> None:
         """The six ESC commands of step k: ``u`` (6,) as the flight core made them (finite, >= 0, inside the
         wire range, which ``python -m autopilot`` gives the core as its ``command_max_rad_s2``)."""
-        enc = self.codec.encode
-        self.can.send_batch([enc(EscCommand(i, v, k)) for i, v in enumerate(u.tolist(), 1)])
+        self.can.send_records(self.codec.pack_step(EscCommand, k, u.tolist(), _ARMED), N_ROTORS)
 
     def stats(self) -> dict:
         """The loop's counters, busy polling and garbage-collection pauses (``--stats-json``)."""

@@ -280,22 +280,27 @@ class PlantProcess:
         if k % HEARTBEAT_EVERY == 0:
             msgs.append(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GENERIC, mavlink.MAV_AUTOPILOT_INVALID,
                                                           0, 0, mavlink.MAV_STATE_ACTIVE, 3))
-        enc = self.codec.encode
-        power = telem.power_W.tolist()
-        frames = [enc(EscStatus(i, n_i, p_i, f_i, k)) for i, n_i, p_i, f_i in
-                  zip(range(1, N_ROTORS + 1), telem.rotor_speed_rad_s.tolist(), power, telem.flags.tolist(),
-                      strict=True)]
-        if k % ELECTRICAL_EVERY == 0:  # the pack's terminal voltage and each ESC's current (sitl.battery)
-            el = pl.electrical()
-            for i, (v, a, c) in enumerate(zip(el.voltage_V.tolist(), el.current_A.tolist(), el.temperature_C.tolist(),
-                                              strict=True), 1):
-                frames.append(enc(EscElectrical(i, v, a, c, k)))
-        if self._drawer is not None:
-            frames = self._impair_down(k, frames)
+        speeds, power, flags = telem.rotor_speed_rad_s.tolist(), telem.power_W.tolist(), telem.flags.tolist()
+        el = pl.electrical() if k % ELECTRICAL_EVERY == 0 else None  # the pack's voltage, each ESC's current
         # ESC statuses first, HIL last: the autopilot waits on its HIL socket, so it wakes once per step
         # with the whole step already in (see autopilot.app.Autopilot._wait). The MARK after them tells
         # the autopilot that every status of step k that was not lost is in.
-        self.bus.send_batch(frames, mark=k)
+        if self._drawer is None:  # the step's records packed at once (MotorBusCodec.pack_step: no frame objects)
+            now = time.time()
+            blob = self.codec.pack_step(EscStatus, k, speeds, power, flags, now=now)
+            if el is not None:
+                blob += self.codec.pack_step(EscElectrical, k, el.voltage_V.tolist(), el.current_A.tolist(),
+                                             el.temperature_C.tolist(), now=now)
+            self.hub.send_local_records(blob, N_ROTORS if el is None else 2 * N_ROTORS, mark=k)
+        else:  # frame by frame: each frame meets its fate (loss, duplication, delay) on the way
+            enc = self.codec.encode
+            frames = [enc(EscStatus(i, n_i, p_i, f_i, k)) for i, n_i, p_i, f_i in
+                      zip(range(1, N_ROTORS + 1), speeds, power, flags, strict=True)]
+            if el is not None:
+                for i, (v, a, c) in enumerate(zip(el.voltage_V.tolist(), el.current_A.tolist(),
+                                                  el.temperature_C.tolist(), strict=True), 1):
+                    frames.append(enc(EscElectrical(i, v, a, c, k)))
+            self.bus.send_batch(self._impair_down(k, frames), mark=k)
         if self.link is not None:
             try:
                 self.link.send(*msgs)

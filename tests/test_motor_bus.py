@@ -643,3 +643,103 @@ def test_decode_counts_are_the_same_on_the_cantools_path() -> None:
         assert fast.decode(msg) == slow.decode(msg)
     assert dataclasses.asdict(fast.stats) == dataclasses.asdict(slow.stats)
     assert fast.stats.decoded > 0 and fast.stats.undecodable > 0 and fast.stats.wrong_length > 0
+
+
+# ---- one step's records at once (MotorBusCodec.pack_step) -------------------------------------------
+def _random_columns(kind: type, codec: MotorBusCodec, rng: np.random.Generator) -> list[list]:
+    cols = []
+    for f in dataclasses.fields(kind):
+        if f.name in ("esc", "step"):
+            continue
+        if f.name == "flags":
+            cols.append([int(x) for x in rng.integers(0, int(EscFlags.POWER_LIMIT | EscFlags.TORQUE_LIMIT
+                                                             | EscFlags.OVER_TEMPERATURE
+                                                             | EscFlags.COMMAND_TIMEOUT) + 1, N_ESC)])
+        elif f.name == "armed":
+            cols.append([bool(x) for x in rng.integers(0, 2, N_ESC)])
+        else:
+            lo, hi = codec.signal_range(kind, f.name)
+            cols.append([float(x) for x in rng.uniform(lo, hi, N_ESC)])
+    return cols
+
+
+def _frame_by_frame(codec: MotorBusCodec, kind: type, step: int, cols: list[list], now: float) -> bytes:
+    from evtol.wire.can_tcp.record import pack_records
+
+    names = [f.name for f in dataclasses.fields(kind) if f.name not in ("esc", "step")]
+    frames = [codec.encode(kind(esc=esc, step=step, **dict(zip(names, vals, strict=True))))
+              for esc, vals in enumerate(zip(*cols, strict=True), 1)]
+    return pack_records(frames, now)
+
+
+def _assert_step_packer_matches_frame_by_frame(codec: MotorBusCodec, rng: np.random.Generator, n: int) -> None:
+    for kind in KINDS:
+        for _ in range(n):
+            step = int(rng.integers(0, 2**40))
+            now = float(rng.uniform(0.0, 2e9))
+            cols = _random_columns(kind, codec, rng)
+            assert codec.pack_step(kind, step, *cols, now=now) == _frame_by_frame(codec, kind, step, cols, now)
+
+
+def test_pack_step_writes_the_same_bytes_as_the_frames_one_by_one(codec: MotorBusCodec) -> None:
+    """The plant's six statuses and the autopilot's six commands packed at once are byte for byte the
+    records of the six frames encoded and packed one by one (every kind, random values over the DBC ranges,
+    steps past 2**32, the range ends)."""
+    _assert_step_packer_matches_frame_by_frame(codec, np.random.default_rng(21), 300)
+    for kind in KINDS:
+        cols = _random_columns(kind, codec, np.random.default_rng(5))
+        for f in dataclasses.fields(kind):
+            if f.name not in ("esc", "step", "flags", "armed"):
+                lo, hi = codec.signal_range(kind, f.name)
+                i = [g.name for g in dataclasses.fields(kind) if g.name not in ("esc", "step")].index(f.name)
+                cols[i] = [lo, hi, lo, hi, 0.0, -0.0]
+        assert codec.pack_step(kind, 7, *cols, now=1.5) == _frame_by_frame(codec, kind, 7, cols, 1.5)
+
+
+def test_pack_step_is_generated_from_the_dbc_and_follows_a_changed_layout() -> None:
+    """A DBC with scattered flag bits, an offset and a moved Armed bit: the packed step still equals the
+    frames one by one; a big-endian layout (no fast path) packs frame by frame and equals them too."""
+    status = _message_block("ESC2_Status")
+    scattered = status
+    for j, name in enumerate(_FLAG_SIGNALS):
+        scattered = scattered.replace(f" SG_ {name} : {80 + j}|1@1+", f" SG_ {name} : {(83 - j) if j else 95}|1@1+")
+    command = _message_block("ESC5_Command")
+    moved = command.replace(" SG_ Armed : 56|1@1+", " SG_ Armed : 63|1@1+")
+    electrical = _message_block("ESC2_Electrical")
+    shifted = electrical.replace(
+        " SG_ BusVoltage : 32|24@1+ (0.001,0) [0|1500]", " SG_ BusVoltage : 32|24@1+ (2,-10) [0|1500]"
+    )
+    codec = MotorBusCodec(_variant_db((status, scattered), (command, moved), (electrical, shifted)))
+    assert "_bits_of_2_[" in codec.step_packer_source(EscStatus)
+    _assert_step_packer_matches_frame_by_frame(codec, np.random.default_rng(9), 100)
+    big = MotorBusCodec(_variant_db(_in_message(_message_block("ESC3_Status"), " SG_ RotorSpeed : 32|24@1-",
+                                                " SG_ RotorSpeed : 39|24@0-")))  # fmt: skip
+    with pytest.raises(KeyError):
+        big.step_packer_source(EscStatus)
+    _assert_step_packer_matches_frame_by_frame(big, np.random.default_rng(10), 50)
+
+
+@pytest.mark.parametrize("bad", ["nan", "range", "step", "flags", "armed", "columns", "kind"])
+def test_pack_step_refuses_what_a_frame_would_refuse(codec: MotorBusCodec, bad: str) -> None:
+    """NaN, a value outside the DBC range (named with its ESC), a negative step, flags outside EscFlags, an
+    armed that is not a bool, the wrong number of columns and a non-frame class: refused, nothing packed."""
+    speeds, power, flags = [100.0] * N_ESC, [1000.0] * N_ESC, [0] * N_ESC
+    args: tuple = (EscStatus, 3, speeds, power, flags)
+    if bad == "nan":
+        speeds[4] = math.nan
+        match = "rotor_speed_rad_s of ESC 5"
+    elif bad == "range":
+        power[0] = 2 * codec.signal_range(EscStatus, "power_W")[1]
+        match = "power_W of ESC 1"
+    elif bad == "step":
+        args, match = (EscStatus, -1, speeds, power, flags), "step"
+    elif bad == "flags":
+        flags[2], match = 16, "flags"
+    elif bad == "armed":
+        args, match = (EscCommand, 3, [0.0] * N_ESC, [True] * 5 + [1]), "armed"
+    elif bad == "columns":
+        args, match = (EscStatus, 3, speeds, power), "columns"
+    else:
+        args, match = (int, 3, speeds), "cannot pack"
+    with pytest.raises((ValueError, TypeError), match=match):
+        codec.pack_step(*args, now=0.0)

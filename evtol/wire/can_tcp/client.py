@@ -294,6 +294,13 @@ class TcpCanBus(can.BusABC):
         if msgs:
             self._write(blob, len(msgs), timeout)
 
+    def send_records(self, blob: bytes, n_frames: int, timeout: float | None = None) -> None:
+        """Send ``n_frames`` frames already packed as wire records (``FixedRecords``,
+        ``MotorBusCodec.pack_step``) with one write: ``send_batch`` without the can.Messages (an evtol_tcp
+        extension; python-can's tools use ``send``). The hub checks every record as it does any other."""
+        if n_frames:
+            self._write(blob, n_frames, timeout)
+
     def _write(self, blob: bytes, n_frames: int, timeout: float | None) -> None:
         deadline = None if timeout is None else time.monotonic() + timeout
         with self._send_lock:

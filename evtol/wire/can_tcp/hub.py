@@ -289,6 +289,12 @@ class TcpCanHub:
             self._send_local_blob(pack_records(msgs) if msgs else b"", len(msgs),
                                   None if mark is None else pack_mark(mark))
 
+    def send_local_records(self, blob: bytes, n_frames: int, mark: int | None = None) -> None:
+        """``send_local_many`` for frames already packed as wire records (``FixedRecords``,
+        ``MotorBusCodec.pack_step``): ``n_frames`` records in ``blob``, then the MARK for step ``mark``."""
+        if n_frames or mark is not None:
+            self._send_local_blob(blob, n_frames, None if mark is None else pack_mark(mark))
+
     def send_mark(self, step: int) -> None:
         """A MARK control record for ``step`` to every authenticated client (no frame)."""
         self.send_local_many((), mark=step)

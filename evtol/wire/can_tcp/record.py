@@ -166,6 +166,44 @@ def pack_records(msgs: Iterable[can.Message], now: float | None = None) -> bytes
     return b"".join(parts)
 
 
+class FixedRecords:
+    """The wire records of a fixed sequence of data frames, packed with one ``struct`` call.
+
+    ``frames``: (arbitration id, data length, FD, bit-rate switch) of each record, in order (standard ids,
+    data frames; checked here by the same rules as every record, ValueError otherwise).
+    ``pack(payloads, now) -> bytes``: the records with those payloads (one bytes of exactly its length per
+    frame; struct pads a short one and truncates a long one, so callers pass the length they declared) and
+    timestamp ``now`` (s, finite) -- byte for byte what ``pack_records`` writes for the same can.Messages
+    with timestamp 0 and ``now``. For a sender of the same frames every step (the motor bus's six statuses
+    or six commands): no can.Message, no per-frame header, one allocation for the whole step.
+    """
+
+    __slots__ = ("n_frames", "size", "_struct", "_fixed")
+
+    def __init__(self, frames: Iterable[tuple[int, int, bool, bool]]) -> None:
+        fmt, fixed = ["<"], []
+        for arb, n, fd, brs in frames:
+            flags = (F_FD | (F_BRS if brs else 0)) if fd else (F_BRS if brs else 0)
+            _record_size(MAGIC, flags, n, arb, 0.0)  # the rules of every record (MalformedRecordError)
+            fmt.append(f"2sBBId{n}s")
+            fixed.append((flags, n, arb))
+        if not fixed:
+            raise ValueError("FixedRecords needs at least one frame")
+        self.n_frames = len(fixed)
+        self._struct = struct.Struct("".join(fmt))
+        self.size = self._struct.size
+        self._fixed = tuple(fixed)
+
+    def pack(self, payloads: Iterable[bytes], now: float) -> bytes:
+        """The records with these payloads (one per frame, in order) and timestamp ``now``."""
+        if not math.isfinite(now):
+            raise ValueError(f"non-finite timestamp {now!r}")
+        args: list[Any] = []
+        for (flags, n, arb), data in zip(self._fixed, payloads, strict=True):
+            args += (MAGIC, flags, n, arb, now, data)
+        return self._struct.pack(*args)
+
+
 def check_header(buf: bytes | bytearray | memoryview, offset: int = 0) -> int:
     """Validate the header at ``offset``; return the full record size. Raises MalformedRecordError."""
     return _record_size(*HEADER.unpack_from(buf, offset))

@@ -21,7 +21,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from typing import Any, Final
@@ -32,7 +33,7 @@ from cantools.database.can import Database
 from cantools.database.can import Message as DbcMessage
 
 from evtol.messages import N_ROTORS as N_ESC
-from evtol.wire.can_tcp.record import new_message
+from evtol.wire.can_tcp.record import FixedRecords, new_message, pack_records
 from evtol.wire.motor_bus.frames import STEP_MODULUS, EscCommand, EscElectrical, EscFrame, EscStatus, _check_esc
 
 DBC_RESOURCE: Final = "motor_bus.dbc"
@@ -190,6 +191,49 @@ def _check_fast_path_layout(lay: _Layout) -> None:
                 raise _NoFastPathError(f"signal {sname}: {x} does not fit its {s.length} raw bits")
 
 
+def _sig_bits(m: DbcMessage, sname: str) -> tuple[int, int, int, bool]:
+    """(start bit, length, raw mask, signed) of signal ``sname`` of DBC message ``m``."""
+    s = m.get_signal_by_name(sname)
+    return s.start, s.length, (1 << s.length) - 1, bool(s.is_signed)
+
+
+def _extract(start: int, mask: int) -> str:
+    return f"(v >> {start} & {_mask(mask)})" if start else f"(v & {_mask(mask)})"
+
+
+def _encode_lines(lay: _Layout, value: Callable[[str], str], range_error: Callable[[int, str], str],
+                  tag: str = "") -> tuple[list[str], str]:
+    """(statements, expression) encoding one frame of ``lay`` as the payload integer: the statements bind
+    and range-check each scaled value (``value(field)`` is its source expression; ``range_error(i, var)`` the
+    statement raising for scaled field i held in ``var``), the expression ORs the raw values into place.
+    ``tag`` makes the local names unique when several frames are encoded in one function."""
+    m = lay.dbc
+    lines: list[str] = []
+    terms: list[str] = []
+    for i, (fname, sname, scale, offset, lo, hi) in enumerate(lay.scaled):
+        start, _length, mask, _signed = _sig_bits(m, sname)
+        x = f"x{tag}{i}"
+        lines += [f"    {x} = {value(fname)}", f"    if not {_literal(lo)} <= {x} <= {_literal(hi)}:",
+                  f"        {range_error(i, x)}"]  # fmt: skip
+        num = x if offset == 0 else f"({x} - {_literal(offset)})"
+        terms.append(f"((round({num} / {_literal(scale)}) & {_mask(mask)}) << {start})")
+    s_start, _s_len, s_mask, _signed = _sig_bits(m, "Step")
+    terms.insert(0, f"({value('step')} & {_mask(s_mask)})" + (f" << {s_start}" if s_start else ""))
+    bits = _BIT_FIELDS[lay.kind]
+    if bits is not None:
+        bfield, bsignals = bits
+        starts = [_sig_bits(m, b)[0] for b in bsignals]
+        if len(starts) == 1:  # one bool
+            terms.append(f"({_mask(1 << starts[0])} if {value(bfield)} else 0)")
+        else:
+            width = _mask((1 << len(starts)) - 1)
+            if starts == list(range(starts[0], starts[0] + len(starts))):  # contiguous, ascending
+                terms.append(f"(({value(bfield)} & {width}) << {starts[0]})")
+            else:
+                terms.append(f"_bits_of{tag}[{value(bfield)} & {width}]")
+    return lines, " | ".join(terms)
+
+
 def _fast_path_source(lay: _Layout, positional_message: bool) -> str:
     """Python source of ``encode(frame) -> can.Message`` and ``decode(data) -> frame | None`` for ``lay``.
 
@@ -199,52 +243,33 @@ def _fast_path_source(lay: _Layout, positional_message: bool) -> str:
     _check_fast_path_layout(lay)
     m, kind = lay.dbc, lay.kind
     n_bytes = m.length
-
-    def sig_bits(sname: str) -> tuple[int, int, int, bool]:
-        s = m.get_signal_by_name(sname)
-        return s.start, s.length, (1 << s.length) - 1, bool(s.is_signed)
-
-    def extract(start: int, mask: int) -> str:
-        return f"(v >> {start} & {_mask(mask)})" if start else f"(v & {_mask(mask)})"
-
-    enc = ["def encode(frame):"]
+    lines, payload = _encode_lines(lay, lambda f: f"frame.{f}", lambda i, _x: f"raise _range_error(_lay, frame, {i})")
+    enc = ["def encode(frame):", *lines, f"    v = {payload}"]
     dec = ["def decode(data):", '    v = _from_bytes(data, "little")']
-    terms: list[str] = []
     values: dict[str, str] = {"esc": _literal(lay.esc)}
     for i, (fname, sname, scale, offset, lo, hi) in enumerate(lay.scaled):
-        start, length, mask, signed = sig_bits(sname)
-        lo_s, hi_s, sc = _literal(lo), _literal(hi), _literal(scale)
-        enc += [f"    x{i} = frame.{fname}", f"    if not {lo_s} <= x{i} <= {hi_s}:",
-                f"        raise _range_error(_lay, frame, {i})"]  # fmt: skip
-        num = f"x{i}" if offset == 0 else f"(x{i} - {_literal(offset)})"
-        terms.append(f"((round({num} / {sc}) & {_mask(mask)}) << {start})")
-        raw = extract(start, mask)
+        start, length, mask, signed = _sig_bits(m, sname)
+        raw = _extract(start, mask)
         if signed:
             half = _mask(1 << (length - 1))
             raw = f"(({raw} ^ {half}) - {half})"
         # raw * scale + offset, as cantools; "+ 0.0" is dropped only where it cannot change the float
         tail = "" if offset == 0 and scale > 0 else f" + {_literal(offset)}"
-        dec += [f"    x{i} = {raw} * {sc}{tail}", f"    if not {lo_s} <= x{i} <= {hi_s}:", "        return None"]
+        dec += [f"    x{i} = {raw} * {_literal(scale)}{tail}",
+                f"    if not {_literal(lo)} <= x{i} <= {_literal(hi)}:", "        return None"]  # fmt: skip
         values[fname] = f"x{i}"
-    s_start, _s_len, s_mask, _signed = sig_bits("Step")
-    terms.insert(0, f"(frame.step & {_mask(s_mask)})" + (f" << {s_start}" if s_start else ""))
-    values["step"] = extract(s_start, s_mask)
+    s_start, _s_len, s_mask, _signed = _sig_bits(m, "Step")
+    values["step"] = _extract(s_start, s_mask)
     bits = _BIT_FIELDS[kind]
     if bits is not None:
         bfield, bsignals = bits
-        starts = [sig_bits(b)[0] for b in bsignals]
+        starts = [_sig_bits(m, b)[0] for b in bsignals]
         if len(starts) == 1:  # one bool
-            terms.append(f"({_mask(1 << starts[0])} if frame.{bfield} else 0)")
-            values[bfield] = f"({extract(starts[0], 1)} == 1)"
+            values[bfield] = f"({_extract(starts[0], 1)} == 1)"
+        elif starts == list(range(starts[0], starts[0] + len(starts))):  # contiguous, ascending
+            values[bfield] = _extract(starts[0], (1 << len(starts)) - 1)
         else:
-            width = _mask((1 << len(starts)) - 1)
-            if starts == list(range(starts[0], starts[0] + len(starts))):  # contiguous, ascending
-                terms.append(f"((frame.{bfield} & {width}) << {starts[0]})")
-                values[bfield] = extract(starts[0], (1 << len(starts)) - 1)
-            else:
-                terms.append(f"_bits_of[frame.{bfield} & {width}]")
-                values[bfield] = f"_value_of[v & {_mask(sum(1 << s for s in starts))}]"
-    enc.append("    v = " + " | ".join(terms))
+            values[bfield] = f"_value_of[v & {_mask(sum(1 << s for s in starts))}]"
     data = f'bytearray(v.to_bytes({n_bytes}, "little"))'
     fd = repr(bool(lay.is_fd))
     if positional_message:  # timestamp, id, extended, remote, error, channel, dlc, data, fd, rx, brs, esi, check
@@ -260,6 +285,15 @@ def _fast_path_source(lay: _Layout, positional_message: bool) -> str:
     dec += [f"    _set_{fname}(f, {expr})" for fname, expr in values.items()]
     dec.append("    return f")
     return "\n".join(enc) + "\n\n\n" + "\n".join(dec) + "\n"
+
+
+def _bits_table(lay: _Layout) -> tuple[int, ...] | None:
+    """For a multi-bit field whose signals are not contiguous: its value -> the bits on the wire."""
+    bits = _BIT_FIELDS[lay.kind]
+    if bits is None or len(bits[1]) < 2:
+        return None
+    starts = [lay.dbc.get_signal_by_name(b).start for b in bits[1]]
+    return tuple(sum(((value >> j) & 1) << s for j, s in enumerate(starts)) for value in range(1 << len(starts)))
 
 
 def _compile_fast_path(lay: _Layout) -> tuple[str, Callable[[Any], can.Message], Callable[[Any], Any]]:
@@ -280,14 +314,71 @@ def _compile_fast_path(lay: _Layout) -> tuple[str, Callable[[Any], can.Message],
     # frozen frame's slots directly instead of re-running __post_init__'s checks.
     for f in dataclasses.fields(kind):
         namespace[f"_set_{f.name}"] = kind.__dict__[f.name].__set__
-    bits = _BIT_FIELDS[kind]
-    if bits is not None and len(bits[1]) > 1:
-        starts = [lay.dbc.get_signal_by_name(b).start for b in bits[1]]
-        table = tuple(sum(((value >> j) & 1) << s for j, s in enumerate(starts)) for value in range(1 << len(starts)))
+    table = _bits_table(lay)
+    if table is not None:
         namespace["_bits_of"] = table
         namespace["_value_of"] = {b: value for value, b in enumerate(table)}
     exec(compile(source, f"<motor_bus fast path {lay.dbc.name}>", "exec"), namespace)  # noqa: S102 - numbers only
     return source, namespace["encode"], namespace["decode"]
+
+
+def _columns(kind: type) -> tuple[str, ...]:
+    """The per-ESC value fields of a frame class, in its field order (every field but esc and step)."""
+    return tuple(f.name for f in dataclasses.fields(kind) if f.name not in ("esc", "step"))
+
+
+def _batch_range_error(lay: _Layout, i: int, x: Any) -> ValueError:
+    fname, _sname, _scale, _offset, lo, hi = lay.scaled[i]
+    return ValueError(f"{lay.kind.__name__}.{fname} of ESC {lay.esc} = {x!r} outside the wire range [{lo}, {hi}] "
+                      f"({lay.dbc.name})")
+
+
+def _step_packer_source(kind: type, lays: list[_Layout]) -> str:
+    """Python source of ``pack(step, <one sequence per value field>, now) -> bytes``: the records of one frame
+    of ``kind`` per ESC (ESC 1..N in order) for one step, from the same DBC-generated terms as the frame
+    encoders, with the frame classes' own checks (step an int >= 0, flags an int of EscFlags bits, armed a
+    bool, every scaled value inside its DBC range, which NaN never is)."""
+    cols = _columns(kind)
+    src = [f"def pack(step, {', '.join(cols)}, now):",
+           "    if type(step) is not int or step < 0:",
+           '        raise ValueError(f"step must be a non-negative int, got {step!r}")']  # fmt: skip
+    bits = _BIT_FIELDS[kind]
+    payloads = []
+    for j, lay in enumerate(lays):
+        tag = f"_{lay.esc}_"
+        if bits is not None:
+            b = f"{bits[0]}[{j}]"
+            if len(bits[1]) == 1:
+                src += [f"    if type({b}) is not bool:",
+                        f'        raise ValueError(f"{bits[0]} must be a bool, got {{{b}!r}}")']  # fmt: skip
+            else:
+                src += [f"    if type({b}) is not int or not 0 <= {b} <= {_mask((1 << len(bits[1])) - 1)}:",
+                        f'        raise ValueError(f"{bits[0]} must be an int of EscFlags bits, got {{{b}!r}}")']
+        lines, payload = _encode_lines(
+            lay, lambda f, j=j: "step" if f == "step" else f"{f}[{j}]",
+            lambda i, x, esc=lay.esc: f"raise _range_error(_lay_{esc}, {i}, {x})", tag)
+        src += lines
+        payloads.append(f"({payload}).to_bytes({lay.length}, \"little\")")
+    src.append(f"    return _records.pack(({', '.join(payloads)},), now)")
+    return "\n".join(src) + "\n"
+
+
+def _compile_step_packer(kind: type, lays: list[_Layout]) -> tuple[str, Callable[..., bytes]]:
+    """(source, pack) of ``kind``'s step packer; raises _NoFastPathError if a layout has no fast path."""
+    for lay in lays:
+        _check_fast_path_layout(lay)
+    records = FixedRecords((lay.frame_id, lay.length, lay.is_fd, lay.is_fd) for lay in lays)
+    source = _step_packer_source(kind, lays)
+    namespace: dict[str, Any] = {"__builtins__": {"round": round, "type": type, "int": int, "bool": bool,
+                                                  "ValueError": ValueError},
+                                 "_records": records, "_range_error": _batch_range_error}
+    for lay in lays:
+        namespace[f"_lay_{lay.esc}"] = lay
+        table = _bits_table(lay)
+        if table is not None:
+            namespace[f"_bits_of_{lay.esc}_"] = table
+    exec(compile(source, f"<motor_bus step packer {kind.__name__}>", "exec"), namespace)  # noqa: S102 - numbers only
+    return source, namespace["pack"]
 
 
 def _cantools_path(lay: _Layout) -> tuple[Callable[[Any], can.Message], Callable[[Any], Any]]:
@@ -385,6 +476,14 @@ class MotorBusCodec:
                 enc, dec = _cantools_path(lay)
             self._encoders[lay.kind][lay.esc] = enc
             self._decoders[fid] = (lay.length, dec, fid)
+        self._step_packers: dict[type, Callable[..., bytes]] = {}
+        self._step_sources: dict[type, str] = {}
+        for kind in _FIELDS:
+            lays = [self._by_kind[(kind, esc)] for esc in range(1, N_ESC + 1)]
+            try:
+                self._step_sources[kind], self._step_packers[kind] = _compile_step_packer(kind, lays)
+            except _NoFastPathError:  # (listed in fallbacks already): frame by frame through ``encode``
+                self._step_packers[kind] = functools.partial(self._pack_step_by_frame, kind)
         self.stats = DecodeStats()
 
     # ---- introspection (for docs, tests, the plant and the autopilot) -------------------------------
@@ -440,6 +539,36 @@ class MotorBusCodec:
         if enc is None:
             raise TypeError(f"cannot encode {frame!r}: expected EscCommand, EscStatus or EscElectrical")
         return enc(frame)
+
+    def pack_step(self, kind: type, step: int, *columns: Sequence[Any], now: float | None = None) -> bytes:
+        """The evtol_tcp wire records of one ``kind`` frame per ESC (1..6, in order) for step ``step``: one
+        sequence of 6 values per value field of the frame class, in its field order (EscStatus: rotor speeds
+        rad/s, powers W, flags; EscCommand: u rad/s^2, armed; EscElectrical: V, A, degC). ``now``: the records'
+        timestamp (s; default time.time()).
+
+        Byte for byte ``pack_records([encode(kind(esc, *values, step)) ...], now)`` (tested), with the same
+        refusals (ValueError for a value outside its DBC range, NaN, a bad step, flags or armed), but without
+        a frame object, a can.Message or a per-frame header: a sender of the same six frames every step
+        (the plant's statuses, the autopilot's commands) hands the bytes to ``TcpCanBus.send_records`` /
+        ``TcpCanHub.send_local_records``. Generated from the DBC like the frame encoders
+        (``step_packer_source``)."""
+        packer = self._step_packers.get(kind)
+        if packer is None:
+            raise TypeError(f"cannot pack {kind!r}: expected EscCommand, EscStatus or EscElectrical")
+        if len(columns) != len(_columns(kind)):
+            raise TypeError(f"pack_step({kind.__name__}) takes the columns {_columns(kind)}, got {len(columns)}")
+        return packer(step, *columns, time.time() if now is None else now)
+
+    def _pack_step_by_frame(self, kind: type, step: int, *args: Any) -> bytes:
+        *columns, now = args
+        names = _columns(kind)
+        frames = [self.encode(kind(esc=esc, step=step, **dict(zip(names, values, strict=True))))
+                  for esc, values in enumerate(zip(*columns, strict=True), 1)]
+        return pack_records(frames, now)
+
+    def step_packer_source(self, kind: type) -> str:
+        """The generated source of ``pack_step`` for ``kind`` (for review). KeyError if it runs frame by frame."""
+        return self._step_sources[kind]
 
     # ---- decode -------------------------------------------------------------------------------------
     def decode(self, msg: can.Message) -> EscFrame | None:
