@@ -44,8 +44,9 @@ bench: $(STAMP)
 report: $(STAMP)
 	$(VPY) -m gcs_tools report
 
-# PROTOCOL_VERSION (300), which pymavlink 2.4.50 does not define: regenerate autopilot/gcs/dialect/protocol_version.py
-# from its XML with pymavlink's mavgen. Run as a script, so it works even when the module it rewrites is broken.
+# PROTOCOL_VERSION (300) and COMPONENT_METADATA (397), which pymavlink 2.4.50 does not define: regenerate
+# autopilot/gcs/dialect/protocol_version.py and component_metadata.py from their XML with pymavlink's mavgen.
+# Run as a script, so it works even when a module it rewrites is broken.
 dialect: $(STAMP)
 	$(VPY) autopilot/gcs/dialect/regenerate.py
 

@@ -13,7 +13,10 @@ What it does, as pymavlink's ``mavfile`` and MAVProxy do, but with bounded, non-
   (``StatusTextAssembler``) and keeps them numbered so a command can ask "what was said since I sent it";
 - sends a GCS HEARTBEAT at 1 Hz while it is polled (as QGroundControl does), once the vehicle is known;
 - with ``signing_key`` signs everything it sends (MAVLink 2 signing, pymavlink's, see ``gcs_tools.signing``) and
-  drops what the vehicle sends unsigned or wrongly signed (counted in ``stats.bad_data``).
+  drops what the vehicle sends unsigned or wrongly signed (counted in ``stats.bad_data``), a message id the
+  dialect does not know included: pymavlink hands such a frame on as ``UNKNOWN_<id>`` without checking its
+  signature, so it is checked here (``signing.unknown_frame_accepted``) before it can set ``remote``, count
+  as a message or reach a handler, the tlog recorder or ``messages``.
 
 Time: ``clock`` (monotonic seconds, for waits and the heartbeat) and ``wall_clock`` (epoch seconds,
 for tlog timestamps) are injectable, so tests can drive them.
@@ -222,7 +225,7 @@ class MavLink:
             self.sock.close()
             why = "already in use (another ground station listening?)" if exc.errno == errno.EADDRINUSE else exc
             raise LinkError(f"cannot listen on udp {host}:{port}: {why}") from None
-        self.mav = mavlink.MAVLink(self, srcSystem=system_id, srcComponent=component_id)
+        self.mav = signing.VerifyingMAVLink(self, srcSystem=system_id, srcComponent=component_id)
         self.mav.robust_parsing = True
         if signing_key is not None:
             signing.enable(self.mav, signing_key, wall_clock())
@@ -337,15 +340,19 @@ class MavLink:
             if hdr is None:
                 self.stats.bad_data += 1
                 continue
-            seq, sysid, compid, _ = hdr
+            seq, sysid, compid, msg_id = hdr
+            mtype = m.get_type()
+            unknown = mtype.startswith("UNKNOWN_")
+            if unknown and not signing.unknown_frame_accepted(self.mav, raw, sysid, compid, msg_id):
+                self.stats.bad_data += 1  # with a key: unsigned or not signed with it (the parser did not look)
+                continue
             if sysid == self.mav.srcSystem and compid == self.mav.srcComponent:
                 continue  # our own packet echoed back
             self.seq.update(sysid, compid, seq)
             self.stats.messages += 1
             if self.remote is None or sysid != GCS_SYSTEM_ID:
                 self.remote = addr
-            mtype = m.get_type()
-            if mtype.startswith("UNKNOWN_"):
+            if unknown:
                 self.stats.unknown_messages += 1
             for fn in self._raw_handlers:
                 self._guard(fn, wall, raw, m)

@@ -8,6 +8,17 @@ the autopilot): exactly 32 raw bytes, or one line holding a passphrase, hashed w
 ``enable(mav, key, now_s)``: sign everything ``mav`` sends (pymavlink's ``MAVLink.signing``, as
 ``mavfile.setup_signing`` fills it): link id 0, timestamp from the wall clock (10 us since 2015-01-01), and accept
 unsigned only RADIO_STATUS / RADIO (what MAVProxy accepts).
+
+What pymavlink leaves open, closed here:
+
+- A message id the dialect does not know comes out of pymavlink's parser as ``UNKNOWN_<id>`` before any
+  signature (or CRC) check, so with a key set an unsigned or forged frame of any unknown id would pass.
+  ``unknown_frame_accepted`` checks such a frame's signature as the parser checks a known one's (the key, and
+  the replay window of its stream); ``gcs_tools.link`` drops the frame unless it passes.
+- pymavlink's ``check_signature`` stores a stream's timestamp before it checks the hash, so one forged packet
+  with a huge timestamp would make every later genuine packet of that stream look replayed.
+  ``VerifyingMAVLink`` (the tools' parser) and ``unknown_frame_accepted`` restore it when the hash fails (as the
+  autopilot's ``autopilot.gcs.signing.VerifyingMAVLink`` does; gcs_tools does not import the autopilot).
 """
 
 from __future__ import annotations
@@ -37,6 +48,46 @@ def enable(mav: mavlink.MAVLink, key: bytes, wall_s: float, link_id: int = 0) ->
     s.allow_unsigned_callback = _allow_unsigned
     s.link_id = link_id
     s.timestamp = max(int(s.timestamp or 0), signing_timestamp(wall_s))
+
+
+def _check_signature_keeping_stream(check, msgbuf: bytearray, system_id: int, component_id: int) -> bool:
+    """``check(msgbuf, system_id, component_id)`` (pymavlink's ``check_signature``); if it fails, the stream's last
+    accepted timestamp is put back as it was."""
+    known = check.__self__.signing.stream_timestamps
+    stream = (msgbuf[-13], system_id, component_id)
+    had, before = stream in known, known.get(stream)
+    ok = bool(check(msgbuf, system_id, component_id))
+    if not ok:
+        if had:
+            known[stream] = before
+        else:
+            known.pop(stream, None)
+    return ok
+
+
+class VerifyingMAVLink(mavlink.MAVLink):
+    """pymavlink's ``MAVLink`` whose ``check_signature`` leaves a stream's last timestamp as it was when a
+    packet's signature does not verify (pymavlink stores it first)."""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:  # noqa: N803
+        return _check_signature_keeping_stream(super().check_signature, msgbuf, srcSystem, srcComponent)
+
+
+def unknown_frame_accepted(mav: mavlink.MAVLink, raw: bytes | bytearray, system_id: int, component_id: int,
+                           msg_id: int) -> bool:
+    """Whether a frame ``mav``'s parser handed on as ``UNKNOWN_<msg_id>`` may be taken: always without a key;
+    with one, only a whole MAVLink 2 frame whose signature verifies with it (pymavlink's ``check_signature``:
+    the key and the stream's replay window), or an id the unsigned-allowed callback admits."""
+    s = mav.signing
+    if s.secret_key is None:
+        return True
+    raw = bytearray(raw)
+    signed = (len(raw) >= mavlink.HEADER_LEN_V2 and raw[0] == mavlink.PROTOCOL_MARKER_V2
+              and raw[2] & mavlink.MAVLINK_IFLAG_SIGNED
+              and len(raw) == mavlink.HEADER_LEN_V2 + raw[1] + 2 + mavlink.MAVLINK_SIGNATURE_BLOCK_LEN)
+    if signed and _check_signature_keeping_stream(mav.check_signature, raw, system_id, component_id):
+        return True
+    return s.allow_unsigned_callback is not None and bool(s.allow_unsigned_callback(mav, msg_id))
 
 
 def refresh(mav: mavlink.MAVLink, wall_s: float) -> None:

@@ -28,7 +28,7 @@ from autopilot.gcs import (
     _statustext_chunks,
     ned_to_global,
 )
-from autopilot.gcs.dialect import decode_protocol_version
+from autopilot.gcs.dialect import decode_component_metadata, decode_protocol_version
 from autopilot.params import to_float32
 from autopilot.tunables import default_store
 from autopilot.vehicle_api import (
@@ -795,10 +795,12 @@ def _index(inbox: list, m) -> int:
 
 def test_what_qgroundcontrol_asks_on_connecting_is_answered_without_text_to_the_pilot(rig: Rig) -> None:
     """QGroundControl's connect conversation, in its order: heartbeat as a GCS, PROTOCOL_VERSION (both
-    ways), AUTOPILOT_VERSION, COMPONENT_METADATA / COMPONENT_INFORMATION, HOME_POSITION, SYSTEM_TIME,
-    BATTERY_STATUS, the three mission lists, the parameters. Each is answered as PX4 answers it (ACCEPTED and
-    PROTOCOL_VERSION 200 both ways; UNSUPPORTED for what this vehicle does not serve), and none puts a
-    STATUSTEXT in front of the pilot."""
+    ways), AUTOPILOT_VERSION, COMPONENT_METADATA (and COMPONENT_INFORMATION, which it asks for only when
+    COMPONENT_METADATA fails), HOME_POSITION, SYSTEM_TIME, BATTERY_STATUS, the three mission lists, the
+    parameters. Each is answered as PX4 answers it (ACCEPTED and PROTOCOL_VERSION 200 both ways; ACCEPTED and
+    COMPONENT_METADATA naming the general metadata file, whose download over FTP is
+    tests/test_gcs_component_metadata.py; UNSUPPORTED for the deprecated COMPONENT_INFORMATION), and none puts
+    a STATUSTEXT in front of the pilot."""
     since = rig.mark()
     rig.gcs.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
     # PROTOCOL_VERSION (300) is not in pymavlink 2.4.50's definitions; the endpoint sends it from the generated
@@ -819,10 +821,21 @@ def test_what_qgroundcontrol_asks_on_connecting_is_answered_without_text_to_the_
     rig.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
     caps = rig.expect("AUTOPILOT_VERSION", since=since_pv).capabilities
     assert caps & mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
-    for msg_id in (397, 395):  # COMPONENT_METADATA, COMPONENT_INFORMATION (ids: not in pymavlink 2.4.50)
-        mark = rig.mark()
-        rig.command(mavlink.MAV_CMD_REQUEST_MESSAGE, msg_id)
-        rig.ack_for(mavlink.MAV_CMD_REQUEST_MESSAGE, mark, mavlink.MAV_RESULT_UNSUPPORTED)
+    # COMPONENT_METADATA (397, not in pymavlink 2.4.50: from the generated dialect, after the ACK; our parser
+    # hands it on as UNKNOWN_397), then COMPONENT_INFORMATION (395, deprecated): UNSUPPORTED, no message.
+    mark = rig.mark()
+    rig.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 397)
+    ack = rig.ack_for(mavlink.MAV_CMD_REQUEST_MESSAGE, mark, mavlink.MAV_RESULT_ACCEPTED)
+    frame = rig.expect("UNKNOWN_397", since=mark)
+    assert _index(rig.inbox, ack) < _index(rig.inbox, frame) and len(rig.collect("UNKNOWN_397", mark)) == 1
+    cm = decode_component_metadata(frame.get_msgbuf())
+    assert cm is not None and cm.uri == "mftp://[;comp=1]/component_information/general.json"
+    assert cm.file_crc == rig.ep.component_metadata.general_crc
+    mark = rig.mark()
+    rig.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 395)
+    rig.ack_for(mavlink.MAV_CMD_REQUEST_MESSAGE, mark, mavlink.MAV_RESULT_UNSUPPORTED)
+    rig.step(5)
+    assert [m.get_type() for m in rig.inbox[mark:] if m.get_type().startswith("UNKNOWN_")] == []
     mark = rig.mark()
     rig.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
     rig.expect("HOME_POSITION", since=mark)

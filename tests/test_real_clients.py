@@ -248,7 +248,8 @@ def test_mavproxy_connects_shows_and_sets_params_arms_takes_off_and_changes_mode
             mon.wait_for(lambda m: m.mode() == "TAKEOFF", 20, "mode TAKEOFF")
 
             # The parameter download runs meanwhile: MAVProxy first asks for ArduPilot's @PARAM/param.pck over
-            # MAVLink FTP, which we do not serve, and falls back to PARAM_REQUEST_LIST after its FTP timeouts.
+            # MAVLink FTP, which the vehicle does not have (NAK FileNotFound: its FTP server holds only the component
+            # metadata, docs/gcs.md section 15), and falls back to PARAM_REQUEST_LIST.
             n_params = int(mp.expect(r"Received (\d+) parameters", 90).group(1))
             t_params = time.monotonic()
             at = mp.send("param show MPC_N")

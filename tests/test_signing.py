@@ -26,7 +26,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from autopilot.gcs import GcsConfig, GcsEndpoint, LinkConfig
 from autopilot.gcs import cli as gcs_cli
 from autopilot.gcs import signing as ap_signing
-from autopilot.gcs.dialect import decode_protocol_version
+from autopilot.gcs.dialect import decode_component_metadata, decode_protocol_version
 from autopilot.gcs.signing import SetupAction, SigningKey, SigningKeyError, load_key_file, setup_signing_action
 from autopilot.tunables import default_store
 from gcs_tools import signing as tool_signing
@@ -280,6 +280,33 @@ def test_protocol_version_from_the_generated_dialect_carries_a_valid_signature_b
         assert rig.ep.stats.handler_errors == 0 and gcs.parser.signing.badsig_count == 0
 
 
+def test_component_metadata_and_its_ftp_download_are_signed_and_unsigned_ftp_gets_no_answer():
+    """COMPONENT_METADATA (397, generated dialect) is signed after its ACK; FTP requests signed with the key get
+    signed answers; an unsigned FTP request is refused by the parser (rx_bad_signature), never reaches the FTP
+    server and gets nothing back."""
+    from autopilot.gcs import ftp
+
+    with signed_rig() as (rig, gcs):
+        since = len(gcs.inbox)
+        gcs.send(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 397, 0, 0, 0, 0, 0, 0))
+        rig.until(lambda: gcs.of("UNKNOWN_397", since))
+        [frame] = gcs.of("UNKNOWN_397", since)
+        cm = decode_component_metadata(bytes(frame.get_msgbuf()), secret_key=KEY)
+        assert cm is not None and cm.file_crc == rig.ep.component_metadata.general_crc
+        assert decode_component_metadata(bytes(frame.get_msgbuf()), secret_key=hashlib.sha256(b"x").digest()) is None
+        open_ro = ftp.pack_payload(1, 0, ftp.Op.OPEN_FILE_RO, 0, 0, b"/component_information/general.json")
+        since = len(gcs.inbox)
+        gcs.send(mavlink.MAVLink_file_transfer_protocol_message(0, 1, 1, open_ro))
+        rig.until(lambda: gcs.of("FILE_TRANSFER_PROTOCOL", since))
+        [reply] = gcs.of("FILE_TRANSFER_PROTOCOL", since)
+        assert reply.get_signed() and bytes(reply.payload)[3] == ftp.Op.ACK
+        other = rig.station(None)
+        other.send(mavlink.MAVLink_file_transfer_protocol_message(0, 1, 1, open_ro))
+        rig.step(50)
+        assert other.inbox == [] and rig.ep.stats.rx_bad_signature == 1 and rig.ep.stats.ftp.requests == 1
+        assert rig.ep.stats.handler_errors == 0 and gcs.parser.signing.badsig_count == 0
+
+
 def _attack_packets(rng: np.random.Generator, legit: list[bytes], n: int = 1000) -> list[tuple[str, bytes]]:
     """n hostile packets: unsigned commands and parameter sets, the same signed with a wrong key, with a
     random signature, and replays of packets the real ground station sent (all seeded)."""
@@ -530,6 +557,77 @@ def test_every_gcs_tools_command_is_accepted_with_the_key_and_refused_without(tm
         assert codes == dict.fromkeys(runs, 0), out.err
         assert "MIS_TAKEOFF_ALT = 5" in out.out and ("takeoff", 3.0) in vehicle.calls and ("land",) in vehicle.calls
         print(f"\ngcs_tools with the key: {len(codes)} of {len(runs)} commands accepted")
+
+
+def _vehicle_frame(msg, key: bytes | None, timestamp: int | None = None, srcSystem: int = 1) -> bytes:
+    """``msg`` packed as the vehicle (system 1, component 1) by an ardupilotmega encoder: unsigned without ``key``,
+    else signed with it, at ``timestamp`` (10 us since 2015) if given."""
+    enc = mavlink.MAVLink(_Sink(), srcSystem=srcSystem, srcComponent=1)
+    if key is not None:
+        tool_signing.enable(enc, key, time.time())
+        if timestamp is not None:
+            enc.signing.timestamp = timestamp
+    enc.send(msg)
+    return enc.file.buf
+
+
+def test_gcs_tools_with_the_key_drop_an_unsigned_or_forged_unknown_message_and_take_a_signed_one():
+    """pymavlink's parser hands an unknown id (here PROTOCOL_VERSION 300, COMPONENT_METADATA 397, 9999) on as
+    UNKNOWN_<id> before it looks at any signature. With a key, gcs_tools' link checks the signature itself: an
+    unsigned or wrongly signed one is counted in bad_data and goes nowhere (no remote learned, no handler, not
+    in messages, not counted as a message); one signed with the key is taken, a replay of it is not, and a
+    forged one with the largest timestamp does not lock the vehicle's stream out."""
+    from autopilot.gcs.command_protocol import protocol_version_message
+    from autopilot.gcs.component_metadata import build_component_metadata, component_metadata_message
+    from gcs_tools.link import MavLink
+
+    other_key = hashlib.sha256(b"not the vehicle's key").digest()
+    cm = component_metadata_message(build_component_metadata(default_store().definitions(), 1), 5)
+    unknown_9999 = _vehicle_frame(protocol_version_message(), None)
+    unknown_9999 = unknown_9999[:7] + (9999).to_bytes(3, "little") + unknown_9999[10:]  # an id nobody defines
+    forged = [
+        _vehicle_frame(protocol_version_message(), None),
+        _vehicle_frame(cm, None),
+        unknown_9999,
+        _vehicle_frame(cm, other_key, timestamp=2**48 - 2),
+        _vehicle_frame(protocol_version_message(), other_key),
+    ]
+    [port] = free_ports(1, socket.SOCK_DGRAM)
+    with MavLink(port, heartbeat_hz=0, signing_key=KEY) as link, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as v:
+        seen: list = []
+        link.add_handler("*", seen.append)
+        link.add_raw_handler(lambda wall, raw, m: seen.append(raw))
+        for frame in forged:
+            v.sendto(frame, ("127.0.0.1", port))
+        link.run_for(0.3)
+        st = link.stats
+        assert (st.datagrams, st.bad_data, st.messages, st.unknown_messages) == (len(forged), len(forged), 0, 0)
+        assert link.remote is None and seen == [] and link.messages == {} and link.seq.received == 0
+        good = _vehicle_frame(cm, KEY)
+        v.sendto(good, ("127.0.0.1", port))
+        got = link.wait_for(lambda m: m.get_type() == "UNKNOWN_397", 2.0)
+        assert got is not None and bytes(got.get_msgbuf()) == good
+        assert link.remote == ("127.0.0.1", v.getsockname()[1]) and st.unknown_messages == 1
+        assert "UNKNOWN_397" in link.messages
+        v.sendto(good, ("127.0.0.1", port))  # the same frame again: a replay
+        link.run_for(0.2)
+        assert (st.bad_data, st.unknown_messages) == (len(forged) + 1, 1)
+
+
+def test_gcs_tools_keep_the_vehicles_stream_after_a_forged_message_with_the_largest_timestamp():
+    """pymavlink stores a stream's timestamp before it checks the hash; the tools' parser puts it back, so a
+    forged HEARTBEAT 'from the vehicle' with timestamp 2^48 - 2 does not make its genuine packets replays."""
+    from gcs_tools.link import MavLink
+
+    hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_HEXAROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 3, 3)
+    [port] = free_ports(1, socket.SOCK_DGRAM)
+    with MavLink(port, heartbeat_hz=0, signing_key=KEY) as link, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as v:
+        v.sendto(_vehicle_frame(hb, hashlib.sha256(b"forger").digest(), timestamp=2**48 - 2), ("127.0.0.1", port))
+        link.run_for(0.2)
+        assert link.stats.bad_data == 1 and link.remote is None
+        v.sendto(_vehicle_frame(hb, KEY), ("127.0.0.1", port))
+        assert link.wait_for(lambda m: m.get_type() == "HEARTBEAT", 2.0) is not None
+        assert link.stats.bad_data == 1 and link.target_system == 1
 
 
 def test_record_without_the_key_still_hears_the_signed_telemetry(tmp_path):

@@ -3,8 +3,9 @@
 Inputs: UDP datagrams from ground stations and API clients; ``VehicleTelemetry`` snapshots from a
 ``VehicleAPI``; the ``ParamStore``; the sim time ``now_s`` passed to ``poll``.
 Outputs: HEARTBEAT, telemetry streams and the vehicle's STATUSTEXT to every ground station of every link;
-command acknowledgements, PARAM_VALUE, mission-protocol answers and refusal texts to the ground station that
-asked; calls to ``VehicleAPI`` for commands (flight-changing ones only from the controlling ground station).
+command acknowledgements, PARAM_VALUE, mission-protocol answers, COMPONENT_METADATA, MAVLink FTP replies (the
+component metadata files) and refusal texts to the ground station that asked; calls to ``VehicleAPI`` for
+commands (flight-changing ones only from the controlling ground station).
 
 Links (PX4 SITL's ports, px4-rc.mavlink): "gcs" bound on 127.0.0.1:18570 sending to 127.0.0.1:14550
 (QGroundControl, MAVProxy), "api" bound on 127.0.0.1:14580 sending to 127.0.0.1:14540 (MAVSDK,
@@ -20,10 +21,10 @@ sends the telemetry streams that are due at their rates in sim time. Nothing her
 clock, so a test drives time explicitly and every run is deterministic.
 
 Encoding and decoding use pymavlink's generated MAVLink 2 classes (the ardupilotmega dialect, a
-superset of common that also holds ESC_TELEMETRY_1_TO_4/5_TO_8, and for PROTOCOL_VERSION, which
-pymavlink 2.4.50 does not define, a one-message dialect generated here with pymavlink's mavgen); the
-sockets are ours because no mavutil connection binds a fixed local port and sends to a default remote
-before a client appears.
+superset of common that also holds ESC_TELEMETRY_1_TO_4/5_TO_8, and for PROTOCOL_VERSION and
+COMPONENT_METADATA, which pymavlink 2.4.50 does not define, one-message dialects generated here with pymavlink's
+mavgen); the sockets are ours because no mavutil connection binds a fixed local port and sends to a default
+remote before a client appears.
 
 Modules (split as PX4 splits its mavlink module):
 
@@ -40,10 +41,13 @@ Modules (split as PX4 splits its mavlink module):
 - ``param_protocol``: PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET, PARAM_VALUE batching.
 - ``command_protocol``: COMMAND_LONG / COMMAND_INT / SET_MODE, the vehicle commands, ACKs, pending commands,
   AUTOPILOT_VERSION and PROTOCOL_VERSION.
-- ``dialect``: PROTOCOL_VERSION (300): its XML, pymavlink's mavgen output for it, the regeneration
-  (``python -m autopilot.gcs.dialect``) and ``decode_protocol_version`` for frames an ardupilotmega parser
-  cannot read.
-- ``mission_ftp``: the empty mission protocol and the FTP NAK.
+- ``dialect``: PROTOCOL_VERSION (300) and COMPONENT_METADATA (397): their XML, pymavlink's mavgen output for
+  each, the regeneration (``python -m autopilot.gcs.dialect``) and ``decode_protocol_version`` /
+  ``decode_component_metadata`` for frames an ardupilotmega parser cannot read.
+- ``component_metadata``: the general and parameter metadata files made from the parameter declarations at
+  start-up, their CRC32 and ``mftp://`` URIs, the COMPONENT_METADATA message (pure).
+- ``ftp``: the read-only MAVLink FTP server of those files (sessions, reads, bursts, NAKs; pure).
+- ``mission_ftp``: the empty mission protocol.
 - ``streams``: the stream table and the message builders (pure functions of a snapshot and the time).
 - ``statustext``: STATUSTEXT chunking and encoding, the state-change texts.
 

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from autopilot.gcs.ftp import FtpStats
 from autopilot.gcs.links import API_LINK, GCS_LINK, LinkConfig, check_host
 from autopilot.gcs.signing import SigningKey
 
@@ -123,7 +124,7 @@ class GcsStats:
     rx_bad_data counts pymavlink BAD_DATA results (bad prefix, bad CRC, bad length); rx_bad_crc the
     CRC failures among them (signature failures are rx_bad_signature, not rx_bad_data). seq_gaps maps a
     remote system id to the number of MAVLink packets it sent that we never saw (from its sequence
-    numbers); seq_duplicates counts repeated numbers.
+    numbers); seq_duplicates counts repeated numbers. ftp: the MAVLink FTP server's counters (``ftp.FtpStats``).
     """
 
     rx_datagrams: int = 0
@@ -164,3 +165,4 @@ class GcsStats:
     texts_suppressed: int = 0  # refusal STATUSTEXTs not sent (rate limit)
     peers_evicted: int = 0
     setup_signing: int = 0  # SETUP_SIGNING messages handled
+    ftp: FtpStats = field(default_factory=FtpStats)  # MAVLink FTP (the component metadata files)

@@ -14,12 +14,15 @@ are due at their rates in sim time. The streams run on sim time; how long a grou
 injected wall clock, so a test drives all three.
 
 The handlers live with their protocol: ``param_protocol.ParamProtocol``,
-``command_protocol.CommandProtocol`` and ``mission_ftp.MissionFtp``; which stream is due on which
+``command_protocol.CommandProtocol``, ``mission_ftp.MissionFtp`` (missions) and ``ftp.FtpServer`` (MAVLink FTP of
+the component metadata files that ``component_metadata`` makes from the parameter declarations at start-up;
+the endpoint hands it each FILE_TRANSFER_PROTOCOL payload and sends its replies); which stream is due on which
 destination, the telemetry snapshot of the poll and the sending of the streams are
 ``stream_schedule.StreamScheduler``'s (the endpoint owns one and drives it from ``poll``); the stream
 messages are built by the pure builders of ``streams``; STATUSTEXT is encoded by ``statustext``. What
 stays here is what needs the endpoint's own state: the links, the clocks, the receiver, control and
-signing, and the commands about the streams (MAV_CMD_SET/GET_MESSAGE_INTERVAL, MAV_CMD_REQUEST_MESSAGE).
+signing, and the commands about the streams (MAV_CMD_SET/GET_MESSAGE_INTERVAL, MAV_CMD_REQUEST_MESSAGE, which
+also answers COMPONENT_METADATA).
 """
 
 from __future__ import annotations
@@ -42,8 +45,11 @@ from autopilot.gcs.command_protocol import (
     final,
     protocol_version_message,
 )
+from autopilot.gcs.component_metadata import ComponentMetadata, build_component_metadata, component_metadata_message
 from autopilot.gcs.config import GcsConfig, GcsStats
+from autopilot.gcs.dialect import component_metadata as component_metadata_dialect
 from autopilot.gcs.dialect import protocol_version
+from autopilot.gcs.ftp import FtpServer
 from autopilot.gcs.links import Sender, UdpLink
 from autopilot.gcs.mission_ftp import MissionFtp
 from autopilot.gcs.param_protocol import ParamProtocol, param_value_message
@@ -51,17 +57,17 @@ from autopilot.gcs.peers import ControlArbiter, Destination, PeerId, RateLimiter
 from autopilot.gcs.signing import SetupAction, SigningKey, setup_signing_action, signing_timestamp
 from autopilot.gcs.statustext import StatustextEncoder
 from autopilot.gcs.stream_schedule import StreamScheduler
-from autopilot.gcs.streams import STREAM_RATE_PARAMS, heartbeat
+from autopilot.gcs.streams import STREAM_RATE_PARAMS, heartbeat, time_boot_ms
 from autopilot.params import ParamStore
 from autopilot.vehicle_api import CommandOutcome, VehicleAPI
 
 _log = logging.getLogger("autopilot.gcs")
 
 _MAX_INTERVAL_US = 2**31 - 1  # MESSAGE_INTERVAL.interval_us is an int32
-#: Messages a ground station asks for on connecting that this vehicle does not serve (ids: pymavlink 2.4.50
-#: has no definitions for them): COMPONENT_INFORMATION 395, COMPONENT_METADATA 397. (PROTOCOL_VERSION 300,
-#: not in pymavlink 2.4.50 either, is served from the generated dialect ``autopilot.gcs.dialect``.)
-_NOT_SERVED = frozenset((395, 397))
+#: Messages a ground station asks for on connecting that this vehicle does not serve: COMPONENT_INFORMATION 395
+#: (deprecated upstream for COMPONENT_METADATA 397, which is served; neither is in pymavlink 2.4.50: 397 and
+#: PROTOCOL_VERSION 300 come from the generated dialect ``autopilot.gcs.dialect``).
+_NOT_SERVED = frozenset((395,))
 _REQUIRED_PARAMS = STREAM_RATE_PARAMS + ("SYS_FAILURE_EN", "SYS_FAIL_PWR", "MIS_TAKEOFF_ALT", "HOME_ALT_M")
 _EXPIRE_EVERY_S = 0.25  # peers and the controller are looked at this often (monotonic s)
 _SIGNING_CLOCK_EVERY_S = 1.0  # signing timestamps are brought up to the wall clock this often
@@ -135,6 +141,10 @@ class GcsEndpoint:
         self._commands.register(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, self._cmd_get_message_interval)
         self._commands.register(mavlink.MAV_CMD_REQUEST_MESSAGE, self._cmd_request_message)
         mission_ftp = MissionFtp(self._cfg, self._stats, self.refusal)
+        # The component metadata files, made once from the declarations (never a checked-in copy), served over FTP.
+        self._metadata = build_component_metadata(params.definitions(), self._cfg.component_id,
+                                                  self._cfg.flight_sw_version)
+        self._ftp = FtpServer(self._metadata.files, stats=self._stats.ftp)
         self._handlers: dict[str, Callable[[UdpLink, object], None]] = {
             "HEARTBEAT": _ignore,
             "PARAM_REQUEST_LIST": self._param_protocol.on_request_list,
@@ -150,7 +160,7 @@ class GcsEndpoint:
             "MISSION_REQUEST_INT": mission_ftp.on_mission_request,
             "MISSION_REQUEST": mission_ftp.on_mission_request,
             "MISSION_ACK": _ignore,
-            "FILE_TRANSFER_PROTOCOL": mission_ftp.on_ftp,
+            "FILE_TRANSFER_PROTOCOL": self._on_file_transfer_protocol,
             "CHANGE_OPERATOR_CONTROL": self._on_change_operator_control,
             "SETUP_SIGNING": self._on_setup_signing,
         }
@@ -165,6 +175,11 @@ class GcsEndpoint:
     def params(self) -> ParamStore:
         """The parameter store served over MAVLink."""
         return self._params
+
+    @property
+    def component_metadata(self) -> ComponentMetadata:
+        """The component metadata served (the general and parameter files, their CRCs and URIs)."""
+        return self._metadata
 
     @property
     def stats(self) -> GcsStats:
@@ -436,6 +451,9 @@ class GcsEndpoint:
             return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), [autopilot_version_message(self._cfg)]
         if msg_id == protocol_version.MAVLINK_MSG_ID_PROTOCOL_VERSION:
             return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), [protocol_version_message()]
+        if msg_id == component_metadata_dialect.MAVLINK_MSG_ID_COMPONENT_METADATA:
+            return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), [component_metadata_message(self._metadata,
+                                                                                             self._boot_ms())]
         if msg_id == mavlink.MAVLINK_MSG_ID_PARAM_VALUE:
             index = as_int(cmd.p[1])
             if index is None or not 0 <= index < self._params.count:
@@ -452,14 +470,31 @@ class GcsEndpoint:
                 return final(mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
             return CommandOutcome(mavlink.MAV_RESULT_ACCEPTED), built
         if msg_id in _NOT_SERVED:
-            # The component metadata (a general metadata file over MAVLink FTP) is not served: UNSUPPORTED,
-            # as the command protocol says for a feature the vehicle does not have, and no text to the pilot.
+            # COMPONENT_INFORMATION, deprecated: UNSUPPORTED (as the command protocol says for a feature the vehicle
+            # does not have) and no text to the pilot; QGroundControl asks for it only when COMPONENT_METADATA fails.
             return final(mavlink.MAV_RESULT_UNSUPPORTED)
         # A message the vehicle does not have: DENIED (the command is supported, its parameter is not), once,
         # without a STATUSTEXT (a ground station asks for many messages on connecting; the pilot need not
         # read about each one). Counted in GcsStats.messages_not_available.
         self._stats.messages_not_available += 1
         return final(mavlink.MAV_RESULT_DENIED)
+
+    def _boot_ms(self) -> int:
+        """The vehicle's time as the streams give it (time_boot_ms of the telemetry snapshot, as SYSTEM_TIME), or
+        the poll's sim time before the first snapshot."""
+        tel = self._schedule.fetch_telemetry(self._now_us) or self._schedule.telemetry
+        return time_boot_ms(tel) if tel is not None else (self._now_us // 1000) & 0xFFFFFFFF
+
+    # ------------------------------------------------------------------ MAVLink FTP
+    def _on_file_transfer_protocol(self, lk: Sender, m) -> None:
+        """FILE_TRANSFER_PROTOCOL addressed to us: the FTP server's replies (``ftp.FtpServer``), each in a
+        FILE_TRANSFER_PROTOCOL to the sender. A client is one ground station component on one link and address."""
+        if not self._cfg.is_target(m.target_system, m.target_component):
+            self._stats.not_for_us += 1
+            return
+        src_sys, src_comp = m.get_srcSystem(), m.get_srcComponent()
+        for payload in self._ftp.handle((lk.peer, src_sys, src_comp), bytes(bytearray(m.payload))):
+            lk.send(mavlink.MAVLink_file_transfer_protocol_message(0, src_sys, src_comp, payload))
 
     # ------------------------------------------------------------------ control and signing
     def _on_change_operator_control(self, lk: Sender, m) -> None:

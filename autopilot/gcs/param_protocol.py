@@ -32,14 +32,17 @@ PARAM_INT_TYPES = {
     mavlink.MAV_PARAM_TYPE_INT32: "<i",
 }
 """struct formats of the integer MAV_PARAM_TYPEs a PARAM_SET may carry."""
+WIRE_PARAM_TYPE = mavlink.MAV_PARAM_TYPE_REAL32
+"""The MAV_PARAM_TYPE every PARAM_VALUE carries, int parameters included (docs/gcs.md section 6); the component
+metadata (``component_metadata``) declares the same type."""
 
 
 def param_value_message(params: ParamStore, index: int) -> mavlink.MAVLink_param_value_message:
-    """PARAM_VALUE of parameter ``index``: the value now held, as REAL32."""
+    """PARAM_VALUE of parameter ``index``: the value now held, as REAL32 (``WIRE_PARAM_TYPE``)."""
     d = params.by_index(index)
     value = float(params.get(d.name))
     return mavlink.MAVLink_param_value_message(
-        d.name.encode("ascii"), value, mavlink.MAV_PARAM_TYPE_REAL32, params.count, index
+        d.name.encode("ascii"), value, WIRE_PARAM_TYPE, params.count, index
     )
 
 

@@ -1,4 +1,5 @@
-"""``python -m autopilot.gcs.dialect [--check]``: regenerate (or check) the generated PROTOCOL_VERSION module."""
+"""``python -m autopilot.gcs.dialect [--check]``: regenerate (or check) the generated modules (PROTOCOL_VERSION,
+COMPONENT_METADATA)."""
 
 from autopilot.gcs.dialect.regenerate import main
 
