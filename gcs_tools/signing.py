@@ -17,14 +17,15 @@ What pymavlink leaves open, closed here:
   the replay window of its stream); ``gcs_tools.link`` drops the frame unless it passes.
 - pymavlink's ``check_signature`` stores a stream's timestamp before it checks the hash, so one forged packet
   with a huge timestamp would make every later genuine packet of that stream look replayed.
-  ``VerifyingMAVLink`` (the tools' parser) and ``unknown_frame_accepted`` restore it when the hash fails (as the
-  autopilot's ``autopilot.gcs.signing.VerifyingMAVLink`` does; gcs_tools does not import the autopilot).
+  ``VerifyingMAVLink`` (the tools' parser, ``evtol.mavlink_signing``, the autopilot's too) and
+  ``unknown_frame_accepted`` restore it when the hash fails.
 """
 
 from __future__ import annotations
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from evtol.mavlink_signing import VerifyingMAVLink, check_signature_keeping_stream  # noqa: F401  (the tools' parser)
 from evtol.signing_key import KEY_LEN, KeyFileError, load_key_file, passphrase_key  # noqa: F401  (the tools' API)
 
 _EPOCH_2015_S = 1420070400
@@ -50,29 +51,6 @@ def enable(mav: mavlink.MAVLink, key: bytes, wall_s: float, link_id: int = 0) ->
     s.timestamp = max(int(s.timestamp or 0), signing_timestamp(wall_s))
 
 
-def _check_signature_keeping_stream(check, msgbuf: bytearray, system_id: int, component_id: int) -> bool:
-    """``check(msgbuf, system_id, component_id)`` (pymavlink's ``check_signature``); if it fails, the stream's last
-    accepted timestamp is put back as it was."""
-    known = check.__self__.signing.stream_timestamps
-    stream = (msgbuf[-13], system_id, component_id)
-    had, before = stream in known, known.get(stream)
-    ok = bool(check(msgbuf, system_id, component_id))
-    if not ok:
-        if had:
-            known[stream] = before
-        else:
-            known.pop(stream, None)
-    return ok
-
-
-class VerifyingMAVLink(mavlink.MAVLink):
-    """pymavlink's ``MAVLink`` whose ``check_signature`` leaves a stream's last timestamp as it was when a
-    packet's signature does not verify (pymavlink stores it first)."""
-
-    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:  # noqa: N803
-        return _check_signature_keeping_stream(super().check_signature, msgbuf, srcSystem, srcComponent)
-
-
 def unknown_frame_accepted(mav: mavlink.MAVLink, raw: bytes | bytearray, system_id: int, component_id: int,
                            msg_id: int) -> bool:
     """Whether a frame ``mav``'s parser handed on as ``UNKNOWN_<msg_id>`` may be taken: always without a key;
@@ -85,7 +63,7 @@ def unknown_frame_accepted(mav: mavlink.MAVLink, raw: bytes | bytearray, system_
     signed = (len(raw) >= mavlink.HEADER_LEN_V2 and raw[0] == mavlink.PROTOCOL_MARKER_V2
               and raw[2] & mavlink.MAVLINK_IFLAG_SIGNED
               and len(raw) == mavlink.HEADER_LEN_V2 + raw[1] + 2 + mavlink.MAVLINK_SIGNATURE_BLOCK_LEN)
-    if signed and _check_signature_keeping_stream(mav.check_signature, raw, system_id, component_id):
+    if signed and check_signature_keeping_stream(mav.check_signature, raw, system_id, component_id):
         return True
     return s.allow_unsigned_callback is not None and bool(s.allow_unsigned_callback(mav, msg_id))
 

@@ -12,9 +12,10 @@ only feeds it and decides what it does not:
 - ``ALLOWED_UNSIGNED``: the messages accepted unsigned while signing is on (HEARTBEAT, RADIO_STATUS and
   RADIO, as the spec suggests and MAVProxy and ArduPilot do): they change nothing on this vehicle. Every
   other unsigned, wrongly signed or replayed packet is dropped by the parser, counted, never dispatched.
-- ``VerifyingMAVLink``: pymavlink's ``MAVLink`` whose ``check_signature`` no longer lets a packet with a
-  *bad* signature move a stream's last timestamp (pymavlink 2.4.50 stores the timestamp before it checks
-  the hash, so one forged packet with timestamp 2**48-1 would lock the real ground station out).
+- ``VerifyingMAVLink`` (``evtol.mavlink_signing``, shared with gcs_tools): pymavlink's ``MAVLink`` whose
+  ``check_signature`` no longer lets a packet with a *bad* signature move a stream's last timestamp
+  (pymavlink 2.4.50 stores the timestamp before it checks the hash, so one forged packet with timestamp
+  2**48-1 would lock the real ground station out).
 - ``enable(mav, key, link_id, timestamp)`` / ``disable(mav)``: what ``mavfile.setup_signing`` does, for a
   bare ``MAVLink`` object (the endpoint's links are not ``mavfile``\\ s).
 - ``setup_signing_action``: the pure rule for a SETUP_SIGNING message (see its docstring).
@@ -32,6 +33,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from evtol.mavlink_signing import VerifyingMAVLink  # noqa: F401  (the endpoint's parser; shared with gcs_tools)
 from evtol.signing_key import MAX_KEY_FILE_BYTES, KeyFileError
 from evtol.signing_key import load_key_file as read_key_file
 
@@ -132,23 +134,6 @@ def refresh_timestamp(mav: mavlink.MAVLink, timestamp: int) -> None:
     link never sends timestamps a restarted receiver takes for a replay."""
     if mav.signing.secret_key is not None and timestamp > mav.signing.timestamp:
         mav.signing.timestamp = timestamp
-
-
-class VerifyingMAVLink(mavlink.MAVLink):
-    """pymavlink's ``MAVLink`` with one fix to ``check_signature``: a packet whose signature does not verify
-    leaves the stream's last timestamp as it was (pymavlink stores it before checking the hash)."""
-
-    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:  # noqa: N803
-        stream = (msgbuf[-13], srcSystem, srcComponent)
-        known = self.signing.stream_timestamps
-        had, before = stream in known, known.get(stream)
-        ok = super().check_signature(msgbuf, srcSystem, srcComponent)
-        if not ok:
-            if had:
-                known[stream] = before
-            else:
-                known.pop(stream, None)
-        return ok
 
 
 class SetupAction(enum.Enum):
