@@ -25,7 +25,17 @@ from gcs_tools import paper_compare
 
 # The paper's published numbers and the adaptive-gain measure live in sitl.paper_targets (sitl.fit fits to them).
 from sitl.paper_targets import CHANNELS as _CHANNELS
-from sitl.paper_targets import PAPER_TABLE5, TAGS, adaptive_gain, rotor16_gap_rad_s
+from sitl.paper_targets import (
+    PAPER_AMPC_LOWER_SUM_PCT,
+    PAPER_FIG5_PEAK_VZ,
+    PAPER_FIG5_SETTLE_S,
+    PAPER_MAX_VY,
+    PAPER_TABLE5,
+    ROTOR16_GAP_RAD_S,
+    TAGS,
+    adaptive_gain,
+    rotor16_gap_rad_s,
+)
 from sitl.paper_targets import paper_rmse as _paper_rmse
 
 RUNS = [("fig5", "ampc", "nonlinear"), ("fig5", "ampc", "lpv"), ("case1", "ampc", "nonlinear"),
@@ -203,18 +213,21 @@ def _claims(s: Suite) -> list[tuple[str, bool, str]]:
                           for c in cases)))
     f5 = m[_key("fig5")]
     f5l = m[_key("fig5", "ampc", "lpv")]
-    out.append(("fig5: V_z converges within 5 s", f5["settle_time_s"] is not None and f5["settle_time_s"] <= 5.0,
+    out.append((f"fig5: V_z converges within {PAPER_FIG5_SETTLE_S:g} s",
+                f5["settle_time_s"] is not None and f5["settle_time_s"] <= PAPER_FIG5_SETTLE_S,
                 f"settle {f5['settle_time_s']:.2f} s" if f5["settle_time_s"] is not None else "not settled"))
-    out.append(("fig5: peak V_z drop of the order of the paper's 0.127 m/s (rigid body) and 0.119 m/s (LPV)",
-                0.1 * 0.127 <= f5["max_abs_vz_m_s"] <= 10 * 0.127,
+    pv = PAPER_FIG5_PEAK_VZ
+    out.append((f"fig5: peak V_z drop of the order of the paper's {pv['nonlinear']:g} m/s (rigid body) and "
+                f"{pv['lpv']:g} m/s (LPV)", 0.1 * pv["nonlinear"] <= f5["max_abs_vz_m_s"] <= 10 * pv["nonlinear"],
                 f"ours {f5['max_abs_vz_m_s']:.3f} m/s (nonlinear), {f5l['max_abs_vz_m_s']:.3f} m/s (LPV plant)"))
     rel = abs(f5["max_abs_vz_m_s"] - f5l["max_abs_vz_m_s"]) / max(f5["max_abs_vz_m_s"], 1e-12)
-    out.append(("fig5: LPV-plant and nonlinear-plant runs differ little (paper: 0.119 vs 0.127 m/s, 6%)",
+    out.append((f"fig5: LPV-plant and nonlinear-plant runs differ little (paper: {pv['lpv']:g} vs {pv['nonlinear']:g} "
+                f"m/s, {100 * abs(pv['nonlinear'] - pv['lpv']) / pv['nonlinear']:.0f}%)",
                 rel < 0.25, f"peak V_z drop differs by {100 * rel:.1f}%; RMSE sums {f5['rmse']['sum']:.4f} vs "
                 f"{f5l['rmse']['sum']:.4f}"))
     n = r[_key("fig5")].x[:, X_ROTOR]
     d16 = rotor16_gap_rad_s(r[_key("fig5")])
-    out.append(("fig5: rotors 1 (FR) and 6 (RL) stay together", d16 < 2.0,
+    out.append(("fig5: rotors 1 (FR) and 6 (RL) stay together", d16 < ROTOR16_GAP_RAD_S,
                 f"max abs(n1 - n6) = {d16:.2f} rad/s (final {abs(n[-1, 0] - n[-1, 5]):.3f} rad/s)"))
     g = adaptive_gain(m[_key("case3")]["rmse"], m[_key("case3", "mpc")]["rmse"])
     gp = adaptive_gain(_paper_rmse("case3"), _paper_rmse("case3_mpc"))
@@ -230,10 +243,12 @@ def _claims(s: Suite) -> list[tuple[str, bool, str]]:
         out.append((f"Case 3 {label}: adaptive {'lower' if plower > 0 else 'higher'} than conventional, as in the "
                     f"paper ({plower:+.1f}%)", (lower > 0) == (plower > 0), f"{a:.4f} vs {c:.4f}: {lower:+.1f}%"))
     a3, c3 = m[_key("case3")]["rmse"]["sum"], m[_key("case3", "mpc")]["rmse"]["sum"]
-    out.append(("Adaptive beats conventional MPC on case 3 (paper: 8.77% lower RMSE sum)", a3 < c3,
+    out.append((f"Adaptive beats conventional MPC on case 3 (paper: {PAPER_AMPC_LOWER_SUM_PCT:g}% lower RMSE sum)",
+                a3 < c3,
                 f"AMPC {a3:.4f} vs MPC {c3:.4f}: {100 * (1 - a3 / c3):.2f}% lower"))
     pk = [m[_key(c)]["peak_motor_power_eq10_pct"] for c in ("case1", "case2", "case3")]
-    out.append(("Peak motor power (eq. 10) grows with severity, case 1 -> 3 (paper 108.9, 131.4, 158.1%)",
+    ppk = ", ".join(f"{PAPER_TABLE5[c]['peak_pct']:g}" for c in ("case1", "case2", "case3"))
+    out.append((f"Peak motor power (eq. 10) grows with severity, case 1 -> 3 (paper {ppk}%)",
                 pk[0] < pk[1] < pk[2],
                 " -> ".join(f"{p:.1f}%" for p in pk)))
     vz = [m[_key(c)]["rmse"]["vz_m_s"] for c in ("case1", "case2", "case3")]
@@ -243,7 +258,8 @@ def _claims(s: Suite) -> list[tuple[str, bool, str]]:
     out.append(("Yaw oscillation grows with severity, none in case 1", yw[0] < 1e-3 and yw[0] < yw[1] < yw[2],
                 "yaw-rate RMSE " + " -> ".join(f"{v:.4f}" for v in yw) + " deg/s"))
     vy = [m[_key(c)]["max_abs_vy_m_s"] for c in ("case1", "case2", "case3")]
-    out.append(("Max forward speed V_y grows slightly, case 1 -> 3 (paper 0.208, 0.213, 0.22 m/s)",
+    pvy = ", ".join(f"{PAPER_MAX_VY[c]:g}" for c in ("case1", "case2", "case3"))
+    out.append((f"Max forward speed V_y grows slightly, case 1 -> 3 (paper {pvy} m/s)",
                 vy[0] <= vy[1] <= vy[2], " -> ".join(f"{v:.3f}" for v in vy) + " m/s"))
     rr = [m[_key(c)]["rmse"]["roll_rate_deg_s"] for c in ("case4", "case5")]
     yy = [m[_key(c)]["rmse"]["yaw_rate_deg_s"] for c in ("case4", "case5")]
@@ -257,7 +273,8 @@ def _claims(s: Suite) -> list[tuple[str, bool, str]]:
     out.append(("Case 6: the front-left rotor works hardest", p6 == 2,
                 f"peak power (eq. 10) on motor {p6} ({TAGS[p6 - 1]})"))
     rt = m[_key("case3")]["wall_s"]
-    out.append(("A 20 s run with the nonlinear model faster than real time (paper: 12 s in MATLAB)",
+    out.append((f"A {m[_key('case3')]['sim_s']:.0f} s run with the nonlinear model faster than real time (paper: a "
+                "20 s run in 12 s in MATLAB)",
                 m[_key("case3")]["realtime_factor"] > 1.0, f"case 3: {rt:.2f} s wall"))
     return out
 
@@ -363,7 +380,8 @@ def _discussion(suites: list[Suite], fit: dict | None = None) -> list[str]:
         "assumed 200% cap) in every case; Table 5 above gives the peaks by the paper's eq. (10) beside the paper's "
         "108.9-158.1%. The `calibrated` preset softens the pitch/roll-rate weights and shows the paper's power "
         f"trend{cal}.",
-        f"- **Adaptation gains little on our model.** From rho = 1 to rho = 3 the continuous A changes by "
+        f"- **Adaptation gains little on our model.** From rho = 1 to rho = 3 the continuous A of the default "
+        f"airframe's LPV family (motor 1) changes by "
         f"{100 * sp['A_rel']:.1f}% (Frobenius norm) and B by {100 * sp['B_rel']:.1f}% (u enters the spin equation "
         "and the yaw reaction with constant gains); what changes is the failed rotor's column (its thrust and moment "
         f"slope 2 k_T n falls to {sp['failed_rotor_slope_ratio']:.2f} of the healthy value) and the spin damping "
@@ -433,12 +451,14 @@ def write_report(suites: list[Suite], docs: Path, command: str, fit: dict | None
     content (its ``held_out`` columns are marked as the check); ``fit_available``: whether the packaged
     paper-fit files exist (None: look)."""
     figdir = docs / "figures"
+    run_s = max(m["sim_s"] for m in suites[0].metrics.values()) if suites and suites[0].metrics else 20.0
     lines = [
         "# Results against the paper",
         "",
         f"Generated by `{command}` on {time.strftime('%Y-%m-%d')} ({platform.machine()}, Python "
         f"{platform.python_version()}). Every number below is measured by that run; the paper's are quoted from "
-        "its Table 5 and text. RMSE as in Table 5: zero references over the whole 20 s run, speeds in m/s, "
+        "its Table 5 and text. RMSE as in Table 5: zero references over the whole "
+        f"{run_s:.0f} s run (the paper's are over 20 s), speeds in m/s, "
         "rates in deg/s, Sum = the plain sum of the six. Peak motor power as the paper defines it, eq. (10): the "
         "power the rotor absorbs at its speed, 100 (n / n_h)^3 % of hover power; the shaft power I_p u n is given "
         "beside it, labelled (it reads the assumed 200% cap whenever a rotor saturates at or above hover speed).",

@@ -38,6 +38,9 @@ PAPER_TABLE5 = {
 PAPER_MAX_VY = {"case1": 0.208, "case2": 0.213, "case3": 0.22}  # m/s, the paper's text on Fig. 6
 PAPER_FIG5_PEAK_VZ = {"nonlinear": 0.127, "lpv": 0.119}  # m/s, the paper's text on Fig. 5
 PAPER_FIG5_SETTLE_S = 5.0  # "V_z and its acceleration converge to stable condition in 5 s"
+#: "the overall RMSE ... can be significantly reduced using the adaptive MPC by 8.77%" (the conclusion; Table 5's
+#: rounded sums give 8.76%)
+PAPER_AMPC_LOWER_SUM_PCT = 8.77
 ROTOR16_GAP_RAD_S = 2.0  # fig5: "the rear-left propeller speed is synchronized with the failed front right"
 TAGS = ("FR", "FL", "MR", "ML", "RR", "RL")
 
