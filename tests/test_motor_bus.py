@@ -719,10 +719,11 @@ def test_pack_step_is_generated_from_the_dbc_and_follows_a_changed_layout() -> N
     _assert_step_packer_matches_frame_by_frame(big, np.random.default_rng(10), 50)
 
 
-@pytest.mark.parametrize("bad", ["nan", "range", "step", "flags", "armed", "columns", "kind"])
+@pytest.mark.parametrize("bad", ["nan", "range", "step", "flags", "armed", "columns", "short", "kind"])
 def test_pack_step_refuses_what_a_frame_would_refuse(codec: MotorBusCodec, bad: str) -> None:
     """NaN, a value outside the DBC range (named with its ESC), a negative step, flags outside EscFlags, an
-    armed that is not a bool, the wrong number of columns and a non-frame class: refused, nothing packed."""
+    armed that is not a bool, the wrong number of columns, a column without one value per ESC and a non-frame
+    class: refused, nothing packed."""
     speeds, power, flags = [100.0] * N_ESC, [1000.0] * N_ESC, [0] * N_ESC
     args: tuple = (EscStatus, 3, speeds, power, flags)
     if bad == "nan":
@@ -739,6 +740,8 @@ def test_pack_step_refuses_what_a_frame_would_refuse(codec: MotorBusCodec, bad: 
         args, match = (EscCommand, 3, [0.0] * N_ESC, [True] * 5 + [1]), "armed"
     elif bad == "columns":
         args, match = (EscStatus, 3, speeds, power), "columns"
+    elif bad == "short":
+        args, match = (EscStatus, 3, speeds, power[:5], flags), "power_W has 5 values"
     else:
         args, match = (int, 3, speeds), "cannot pack"
     with pytest.raises((ValueError, TypeError), match=match):

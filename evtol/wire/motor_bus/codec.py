@@ -557,6 +557,10 @@ class MotorBusCodec:
             raise TypeError(f"cannot pack {kind!r}: expected EscCommand, EscStatus or EscElectrical")
         if len(columns) != len(_columns(kind)):
             raise TypeError(f"pack_step({kind.__name__}) takes the columns {_columns(kind)}, got {len(columns)}")
+        for name, col in zip(_columns(kind), columns, strict=True):
+            if len(col) != N_ESC:
+                raise ValueError(f"pack_step({kind.__name__}): {name} has {len(col)} values, one per ESC "
+                                 f"({N_ESC}) needed")
         return packer(step, *columns, time.time() if now is None else now)
 
     def _pack_step_by_frame(self, kind: type, step: int, *args: Any) -> bytes:
