@@ -10,8 +10,9 @@ Modules (every public name is re-exported here; import from ``evtol.wire.motor_b
 - ``frames``: ``EscCommand`` (autopilot -> ESC i, 0x100 + i, every 1 ms), ``EscStatus`` (ESC i ->
   autopilot, 0x200 + i, every 1 ms), ``EscElectrical`` (ESC i -> autopilot, 0x210 + i, 100 ms),
   validated at construction; ``STEP_MODULUS`` (steps travel modulo 2**32).
-- ``codec``: ``load_database()`` and ``MotorBusCodec``, whose per-frame encoders and decoders are
-  compiled from the loaded DBC (``encode(frame) -> can.Message`` raises ValueError outside the DBC
+- ``codec``: ``load_database()`` and ``MotorBusCodec``, whose per-frame encoders and decoders and per-step
+  packers (``pack_step``) are compiled from the loaded DBC by ``codegen`` (``encode(frame) -> can.Message``
+  raises ValueError outside the DBC
   range; ``decode(msg) -> frame | None`` never raises and counts rejections in ``DecodeStats``).
 - ``steps``: ``StepTracker`` (lost, duplicate and out-of-order steps per ESC, modulo 2**32),
   ``StepCollector`` (the lockstep gate: one frame per ESC for the expected step) and ``StatusFill``
