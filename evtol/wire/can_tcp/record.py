@@ -183,7 +183,7 @@ class FixedRecords:
     def __init__(self, frames: Iterable[tuple[int, int, bool, bool]]) -> None:
         fmt, fixed = ["<"], []
         for arb, n, fd, brs in frames:
-            flags = (F_FD | (F_BRS if brs else 0)) if fd else (F_BRS if brs else 0)
+            flags = (F_FD if fd else 0) | (F_BRS if brs else 0)
             _record_size(MAGIC, flags, n, arb, 0.0)  # the rules of every record (MalformedRecordError)
             fmt.append(f"2sBBId{n}s")
             fixed.append((flags, n, arb))

@@ -12,8 +12,8 @@ Modules (every public name is re-exported here; import from ``evtol.wire.motor_b
   validated at construction; ``STEP_MODULUS`` (steps travel modulo 2**32).
 - ``codec``: ``load_database()`` and ``MotorBusCodec``, whose per-frame encoders and decoders and per-step
   packers (``pack_step``) are compiled from the loaded DBC by ``codegen`` (``encode(frame) -> can.Message``
-  raises ValueError outside the DBC
-  range; ``decode(msg) -> frame | None`` never raises and counts rejections in ``DecodeStats``).
+  raises ValueError outside the DBC range; ``decode(msg) -> frame | None`` never raises and counts rejections
+  in ``DecodeStats``).
 - ``steps``: ``StepTracker`` (lost, duplicate and out-of-order steps per ESC, modulo 2**32),
   ``StepCollector`` (the lockstep gate: one frame per ESC for the expected step) and ``StatusFill``
   (each ESC's newest status, to stand in for one lost on the bus).
